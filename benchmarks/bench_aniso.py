@@ -32,6 +32,14 @@ def _med(xs):
     return statistics.median(xs), max(xs)
 
 
+def _plant(cfg):
+    """The robot's generalised plant of ``cfg`` (as :func:`rtctrl.assembly.load_design` builds it)."""
+    from rtctrl.aniso.robot_design import robot_plant
+    from rtctrl.model import Robot
+
+    return robot_plant(Robot(cfg.robot), cfg.loop.period, cfg.design, cfg.disturbance)
+
+
 def bench_import() -> None:
     ts = []
     for _ in range(3):
@@ -49,10 +57,11 @@ def bench_design(reps: int) -> None:
     from rtctrl.aniso.robot_design import design_all
 
     cfg = rtctrl.config.load(REPO / "config" / "default.yaml", ["design.cache=false"])
+    P = _plant(cfg)
     import cvxpy  # noqa: F401  (import outside the timing)
     totals, per = [], {}
     for _ in range(reps):
-        d = design_all(cfg)
+        d = design_all(cfg.design, P)
         totals.append(d.design_time)
         for r in d.records():
             per.setdefault((r.kind, r.problem), []).append((r.total_time, r.solve_time, r.formulation))
@@ -77,10 +86,9 @@ def bench_solvers(reps: int) -> None:
     import rtctrl.config
     from rtctrl.aniso import synthesis as syn
     from rtctrl.aniso.classical import kalman
-    from rtctrl.aniso.robot_design import robot_plant
 
     cfg = rtctrl.config.load(REPO / "config" / "default.yaml")
-    P = robot_plant(cfg)
+    P = _plant(cfg)
     Ts, a = cfg.loop.period, cfg.design.a
     wgt = 1.0 / np.sqrt(np.diag(kalman(P).Sigma))  # same weighting as the robot design
     Pf = P.replace(C_e=wgt[:, None] * P.C_e)

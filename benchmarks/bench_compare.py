@@ -52,13 +52,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="2 s of the trajectory per kind")
     args = ap.parse_args()
-    from rtctrl.aniso.robot_design import load_or_design
-    from rtctrl.control.factory import build_controller
-    from rtctrl.loop.runner import run_cycles
+    from rtctrl.assembly import build_controller, load_design, run_cycles
 
     cfg = with_mismatch(config.default())
     duration = 2.0 if args.quick else None
-    design = load_or_design(cfg)
+    design = load_design(cfg)
     n = run_cycles(cfg, duration)
     print(f"{n} cycles per kind at Ts = {cfg.loop.period * 1e3:g} ms, BLAS pinned to 1 thread")
     print(f"{'kind':20s} {'update p50':>11s} {'p99':>9s} {'max':>9s} {'cycle':>9s} {'x real time':>12s}")

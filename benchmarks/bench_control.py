@@ -18,6 +18,20 @@ What is timed, all in one process with BLAS pinned to one thread (threadpoolctl)
 Targets (issue 4): default controller p99 <= 400 µs; ratio <= 1.15; ours >= 3x OSQP at
 equal accuracy. The gains are the SDP designs (rtctrl.aniso.robot_design) when available,
 else (or with --kalman-gains) the classical LQR/Kalman gains.
+
+Before/after (``--baseline REV``): ``controller.update()`` per kind (default: the default
+kind mpc_ha_reference, mpc, ha and computed_torque; ``--kinds``) on REV's tree (exported to a
+temporary directory) and on the work tree, in one run, in rounds; per round a fresh
+interpreter per tree with BLAS pinned to one thread (benchmarks/probe.py; see
+benchmarks/baseline.py), the two advancing the S alternately in ``--steps`` steps. Each kind
+runs in its own closed loop on the sim backend, the kinds in rotating blocks of 25 cycles
+as above; the SDP designs come from each tree's design cache (``--set design.cache_dir=DIR``
+points both at DIR). Printed: median / p99 per kind and tree, the ratios after/before of the
+pooled medians and p99 and the median of the ratios of back-to-back steps ("paired"), of
+the wall time and of the thread's CPU time::
+
+    python benchmarks/bench_control.py --baseline 9b788fb                  # 6 rounds x 7 s of the S (~1.5 min)
+    python benchmarks/bench_control.py --baseline 9b788fb --seconds 3 --rounds 8 --kinds mpc_ha_reference mpc
 """
 from __future__ import annotations
 
@@ -35,8 +49,9 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 
 import rtctrl.config  # noqa: E402
 from drivers.base import Feedback  # noqa: E402
-from rtctrl.control.factory import build_controller, classical_gains, gains_from_design, make_controller  # noqa: E402
-from rtctrl.loop.record import new_records  # noqa: E402
+from rtctrl.assembly import build_controller, load_design  # noqa: E402
+from rtctrl.control.factory import centre_plant, classical_gains, gains_from_design, make_controller  # noqa: E402
+from rtctrl.record import new_records  # noqa: E402
 from rtctrl.model import Robot  # noqa: E402
 from rtctrl.model.disturbance import DisturbanceGenerator  # noqa: E402
 from rtctrl.model.trajectory import Reference  # noqa: E402
@@ -57,8 +72,7 @@ def load_gains(cfg, kalman_only: bool):
     design = None
     if not kalman_only:
         try:
-            from rtctrl.aniso.robot_design import load_or_design
-            design = load_or_design(cfg)
+            design = load_design(cfg)
         except Exception as exc:  # noqa: BLE001 - report and fall back
             print(f"# SDP design unavailable ({type(exc).__name__}: {exc}); using LQR/Kalman gains")
     source = "SDP designs (rtctrl.aniso.robot_design)" if design is not None else "LQR + Kalman gains"
@@ -66,8 +80,10 @@ def load_gains(cfg, kalman_only: bool):
     def make(c):
         if c.controller.kind == "computed_torque":
             return build_controller(c)
-        gains = gains_from_design(c, design) if design is not None else classical_gains(c, True)
-        return make_controller(c, gains, robot=robot, reference=ref)
+        gains = (gains_from_design(c.controller, design) if design is not None
+                 else classical_gains(centre_plant(robot, c.loop.period, c.disturbance), True))
+        return make_controller(c.controller, gains, robot=robot, reference=ref, period=c.loop.period,
+                               u_max=c.robot.u_max)
     return source, make
 
 
@@ -150,14 +166,14 @@ def bench_osqp(cfg, ctl, snaps, u_max):
     cols = np.repeat(np.arange(nu), np.diff(P0.indptr))
     rows = P0.indices
     Aeq = sp.csc_matrix(np.hstack([np.eye(4), np.zeros((4, nu - 4))]))
-    l, u = -u_max * np.ones(4), u_max * np.ones(4)
+    lo, hi = -u_max * np.ones(4), u_max * np.ones(4)
     results = {}
     for label, settings in (("OSQP default (eps 1e-3)", {}),
                             ("OSQP tight (eps 1e-10)", {"eps_abs": 1e-10, "eps_rel": 1e-10,
                                                         "max_iter": 100000})):
         solver = osqp.OSQP()
         solver.setup(sp.csc_matrix((Hs[0][0][P0.indices, cols], P0.indices, P0.indptr), shape=(nu, nu)),
-                     -Hs[0][1], Aeq, l, u, verbose=False, warm_starting=True, **settings)
+                     -Hs[0][1], Aeq, lo, hi, verbose=False, warm_starting=True, **settings)
         t_solve, err, iters = [], [], []
         for (H, g), U in zip(Hs, Us):
             t0 = time.perf_counter_ns()
@@ -196,12 +212,78 @@ def breakdown(ctl, fb_angle, reps: int = 2000) -> list[tuple[str, float, float]]
     return out
 
 
+BASELINE_KINDS = ("mpc_ha_reference", "mpc", "ha", "computed_torque")
+
+
+def before_after(args) -> int:
+    """``--baseline REV``: controller.update() per kind, REV vs the work tree (see the module docstring)."""
+    import baseline as bl
+
+    commit = bl.resolve(bl.REPO, args.baseline)
+    period = rtctrl.config.load(None, args.overrides).loop.period
+    chunks = max(1, args.steps)
+    per_step = max(BLOCK, int(round(args.seconds / period / chunks)))
+    cycles = per_step * chunks
+    probe_args = ["--cycles", str(cycles), "--kinds", *args.kinds, *[x for o in args.overrides for x in ("--set", o)]]
+    steps = [("control", per_step)] * chunks
+    print(bl.header(args.baseline, commit, args.rounds, len(steps)), flush=True)
+
+    def report(r: int, label: str, got: list[dict], meta: dict) -> None:
+        print(f"round {r + 1} {label:<6} update median " + ", ".join(
+            f"{k} {np.median(bl.pooled([{'steps': got}], f'update_{k}_us')):.1f}" for k in args.kinds) + " us",
+            flush=True)
+
+    with bl.exported(bl.REPO, commit) as before_tree:
+        runs = bl.rounds(args.rounds, {"before": before_tree, "after": bl.REPO}, "control", probe_args, steps, report)
+    B, A = runs["before"], runs["after"]
+    skip = 100                                               # warm-up of each round (as above)
+    for rs in (B, A):                                        # only the first step of a round warms up
+        for r in rs:
+            r["steps"][0] = {k: v[skip:] for k, v in r["steps"][0].items()}
+    med = np.median
+    print(f"\ncontroller.update() [µs], {cycles} cycles per kind and round ({cycles * period:g} s of the S in "
+          f"{chunks} steps of {per_step}; first {skip} of a round skipped), {args.rounds} rounds per tree, pooled;\n"
+          f"sim backend, kinds in rotating blocks of {BLOCK}; paired = median over the back-to-back step pairs "
+          f"of after/before of the step medians")
+    print(f"{'kind':22s}{'before':>18s}{'after':>18s}{'after/before':>27s}")
+    print(f"{'':22s}" + f"{'median':>9s}{'p99':>9s}" * 3 + f"{'paired':>9s}")
+    default = rtctrl.config.default().controller.kind
+    for suffix, clock in (("_us", "wall time (perf_counter)"), ("_cpu_us", "thread CPU time (thread_time)")):
+        print(clock)
+        for kind in args.kinds:
+            key = f"update_{kind}{suffix}"
+            b, a = bl.pooled(B, key), bl.pooled(A, key)
+            pr = bl.paired(B, A, key, lambda x: float(med(x)))
+            mark = "  <- default" if kind == default else ""
+            print(f"{'  ' + kind:22s}{med(b):9.1f}{bl.pct(b, 99):9.1f}{med(a):9.1f}{bl.pct(a, 99):9.1f}"
+                  f"{bl.ratio(med(a), med(b)):>9s}{bl.ratio(bl.pct(a, 99), bl.pct(b, 99)):>9s}"
+                  f"{float(med(pr)):9.3f}{mark}")
+    for tag, rs in (("before", B), ("after", A)):
+        designs = sorted({d for r in rs for d in r["meta"]["design"]})
+        print(f"{tag}: api {rs[0]['meta']['api']}; design: {'; '.join(designs) or 'none needed'}")
+    print(bl.loadavg())
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="1500 cycles (3 s of the S)")
     ap.add_argument("--full", action="store_true", help="the whole S, 3500 cycles (default)")
     ap.add_argument("--kalman-gains", action="store_true", help="use the LQR/Kalman gains, skip the SDP designs")
+    ap.add_argument("--baseline", metavar="REV", help="compare controller.update() of git revision REV (before) "
+                    "with the work tree (after) in one run, interleaved in rounds")
+    ap.add_argument("--rounds", type=int, default=6, help="with --baseline: rounds (default 6)")
+    ap.add_argument("--seconds", type=float, default=7.0,
+                    help="with --baseline: seconds of the S per kind and round (default 7 = the whole S)")
+    ap.add_argument("--steps", type=int, default=7, help="with --baseline: each round is taken in this many "
+                    "alternating steps per tree (default 7: 500 cycles each)")
+    ap.add_argument("--kinds", nargs="+", default=list(BASELINE_KINDS), metavar="KIND",
+                    help=f"with --baseline: kinds to time (default {' '.join(BASELINE_KINDS)})")
+    ap.add_argument("--set", dest="overrides", action="append", default=[],
+                    help="with --baseline: config override key.path=value for both trees (repeatable)")
     args = ap.parse_args()
+    if args.baseline:
+        return before_after(args)
     steps = 1500 if args.quick else 3500
     threadpool_limits(1)
     cfg = rtctrl.config.default()

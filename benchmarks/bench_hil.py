@@ -7,7 +7,11 @@ Prints, side by side:
    thread: read / write time per cycle (median, p99, max), lateness, frames
    per cycle, and the bus load those frames would have at 1 Mbit/s
    (worst-case stuffed frame lengths of the frames actually seen);
-2. CPU per SYNC of the emulated drives' cyclic path (RPDO latch, 402 state,
+2. CPU per call of the master's hot path alone: ``read()`` and ``write()``
+   with inline emulated drives on an in-memory bus pair (no virtual-bus frame
+   copies), their ``poll()`` time subtracted (unpaced cycles; min / median of
+   5 runs);
+3. CPU per SYNC of the emulated drives' cyclic path (RPDO latch, 402 state,
    TPDO packing; plant step excluded and shown separately) against the same
    work done with ``canopen.LocalNode`` objects (Network.notify dispatch,
    PdoMap decoding, PdoVariable.raw + transmit for the TPDOs).
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import queue
 import struct
 import sys
 import time
@@ -32,10 +37,13 @@ from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from drivers import open_drives  # noqa: E402
+from drivers.canopen402 import CiA402DriveSet  # noqa: E402
 from drivers.canopen402 import objects as ob  # noqa: E402
+from drivers.canopen402 import protocol as pr  # noqa: E402
 from drivers.canopen402.bus import frame_bits  # noqa: E402
+from drivers.canopen402.codec import nmt_frame  # noqa: E402
 from rtctrl import config  # noqa: E402
+from rtctrl.assembly import build_plant, open_drives  # noqa: E402
 from rtctrl.loop.clock import MonotonicClock  # noqa: E402
 from sim_hw.emulated402 import Emulated402Drives  # noqa: E402
 
@@ -57,7 +65,7 @@ def run_loop(emulate: str, cycles: int) -> dict:
     drives.activate()
     while listener.recv(0.0) is not None:
         pass
-    emu = getattr(drives, "_owned", [None])[0]
+    emu = drives.owned[0]
     clock = MonotonicClock(spin=0.0002)
     d_read, d_write, late, emu_t, stale = (np.empty(cycles) for _ in range(5))
     u = np.zeros(4)             # hold still: the cost per cycle does not depend on the motion
@@ -90,7 +98,8 @@ def run_loop(emulate: str, cycles: int) -> dict:
 class _NullPlant:
     """Constant plant: isolates the protocol cost from the dynamics."""
 
-    applied_torque = np.zeros(4)
+    def __init__(self):
+        self.applied_torque = np.zeros(4)
 
     def step(self, u):
         self.applied_torque[:] = u
@@ -102,21 +111,103 @@ class _NullPlant:
         return np.zeros(4)
 
 
+class _MemoryBus(can.BusABC):
+    """One end of an in-process bus pair without copies: what one end sends, the other receives.
+
+    python-can's virtual bus copies every frame for every receiver, which costs more than the
+    master's own code; on this pair the master's CPU shows.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(channel="memory")
+        self.rx: queue.SimpleQueue[can.Message] = queue.SimpleQueue()
+        self.other: _MemoryBus | None = None
+
+    @classmethod
+    def pair(cls) -> tuple[_MemoryBus, _MemoryBus]:
+        a, b = cls(), cls()
+        a.other, b.other = b, a
+        return a, b
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.other.rx.put(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        try:
+            return (self.rx.get_nowait() if timeout == 0.0 else self.rx.get(timeout=timeout)), False
+        except queue.Empty:
+            return None, False
+
+
+class _TimedPeer:
+    """The inline emulated drives, with the thread CPU time spent in their poll() summed in ``t``."""
+
+    def __init__(self, emu):
+        self.emu, self.t = emu, 0.0
+
+    def poll(self):
+        a = time.thread_time()
+        self.emu.poll()
+        self.t += time.thread_time() - a
+
+    def stop(self):
+        self.emu.stop()
+
+    def close(self):
+        self.emu.close()
+
+
+def master_hot_path(cycles: int, runs: int = 5) -> tuple[list[float], list[float]]:
+    """Sorted per-run CPU s per read() and per write() of the master alone: emulated drives inline on an
+    in-memory bus pair, their poll() subtracted; unpaced, torque 0.01 N m on every drive."""
+    cfg = config.default()
+    d = dataclasses.replace(cfg.drives, backend="canopen402", tpdo_timeout_cycles=10**6, heartbeat_consumer=600.0)
+    reads, writes = [], []
+    for _ in range(runs):
+        master_bus, drives_bus = _MemoryBus.pair()
+        emu = Emulated402Drives(_NullPlant(), channel="memory", node_ids=d.node_ids, bus=drives_bus)
+        emu.start()
+        peer = _TimedPeer(emu)
+        drives = CiA402DriveSet(d, period=TS, torque_limit=cfg.robot.u_max, peer=peer, owned=(peer,),
+                                bus=master_bus)
+        drives.configure()
+        drives.activate()
+        u = np.full(4, 0.01)
+        r = w = 0.0
+        for _ in range(cycles):
+            peer.t = 0.0
+            a = time.thread_time()
+            drives.read()
+            b = time.thread_time()
+            polled = peer.t
+            drives.write(u)
+            c = time.thread_time()
+            r += b - a - polled
+            w += c - b - (peer.t - polled)
+        if drives.state.name != "ACTIVE":
+            raise SystemExit(f"hot path: drives left ACTIVE: {list(drives.events)[-3:]}")
+        drives.shutdown()                       # closes the emulated drives and their bus end
+        master_bus.shutdown()                   # given to the master: not closed by it
+        reads.append(r / cycles)
+        writes.append(w / cycles)
+    return sorted(reads), sorted(writes)
+
+
 def _master_frames(bus, k):
     for nid in (1, 2, 3, 4):
-        bus.send(can.Message(arbitration_id=0x200 + nid, data=ob.pdo_struct(ob.RPDO1_MAPPING).pack(0x0F, k % 100),
-                             is_extended_id=False))
-    bus.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+        bus.send(can.Message(arbitration_id=pr.COB_RPDO1 + nid,
+                             data=ob.pdo_struct(ob.RPDO1_MAPPING).pack(0x0F, k % 100), is_extended_id=False))
+    bus.send(can.Message(arbitration_id=pr.COB_SYNC, data=b"", is_extended_id=False))
 
 
 def cpu_ours(n: int) -> float:
     ch = f"cpu-{uuid.uuid4().hex}"
     master = can.Bus(interface="virtual", channel=ch)
     emu = Emulated402Drives(_NullPlant(), channel=ch)
-    emu._nmt(0x01, 0)
+    emu.handle(nmt_frame(pr.NMT_START))
     for d in emu.nodes:             # configure the documented mapping directly in the data store
         _set_mapping(d.local)
-        d._reload()
+        d.reload()
     while master.recv(0.0) is not None:
         pass
     t = _cpu_per_cycle(master, n, emu.poll)
@@ -141,14 +232,11 @@ def _cpu_per_cycle(master, n: int, handle) -> float:
 def _set_mapping(local):
     """The documented mapping written straight into a LocalNode's data store (no SDO round trips)."""
     st = local.data_store
-    st.setdefault(0x1600, {})
-    st.setdefault(0x1A00, {})
-    for s, e in enumerate(ob.RPDO1_MAPPING, 1):
-        st[0x1600][s] = struct.pack("<L", ob.map_entry(*e))
-    st[0x1600][0] = bytes([len(ob.RPDO1_MAPPING)])
-    for s, e in enumerate(ob.TPDO1_MAPPING, 1):
-        st[0x1A00][s] = struct.pack("<L", ob.map_entry(*e))
-    st[0x1A00][0] = bytes([len(ob.TPDO1_MAPPING)])
+    for table, mapping in ((ob.RPDO_MAP, ob.RPDO1_MAPPING), (ob.TPDO_MAP, ob.TPDO1_MAPPING)):
+        entries = st.setdefault(table, {})
+        for s, e in enumerate(mapping, 1):
+            entries[s] = struct.pack("<L", ob.map_entry(*e))
+        entries[0] = bytes([len(mapping)])
 
 
 def cpu_localnode(n: int) -> float:
@@ -177,7 +265,7 @@ def cpu_localnode(n: int) -> float:
             tp["Torque actual value"].raw = tq
             tp.transmit()
 
-    net.subscribe(0x80, on_sync)
+    net.subscribe(pr.COB_SYNC, on_sync)
 
     def dispatch():
         while (m := bus.recv(0.0)) is not None:
@@ -190,8 +278,7 @@ def cpu_localnode(n: int) -> float:
 
 
 def plant_step_time(n: int) -> float:
-    from sim_hw.sim_drive import default_plant
-    plant = default_plant(config.default())
+    plant = build_plant(config.default())
     u = np.full(4, 0.01)
     a = time.thread_time()
     for _ in range(n):
@@ -209,6 +296,7 @@ def main(argv=None) -> int:
     with threadpool_limits(1):
         rows = [run_loop(mode, cycles) for mode in ("inline", "thread")]
         n = 1000 if args.quick else 3000
+        hot_read, hot_write = master_hot_path(n)
         ours, theirs, plant = cpu_ours(n), cpu_localnode(n), plant_step_time(n)
     print(f"HIL at {1 / TS:.0f} Hz, {cycles} cycles, master + 4 emulated CiA 402 drives, virtual bus, one process")
     print(f"{'emulated drives':16s} {'read med/p99/max us':>22s} {'write med/p99/max us':>23s} "
@@ -220,6 +308,10 @@ def main(argv=None) -> int:
               f"{r['frames_per_cycle']:10.2f} {r['load_1M']:7.1%} {r['stale_cycles']:6d}")
     print("  (inline: write includes the drives' SYNC handling and the plant step; thread: they run in their "
           "own thread, read waits for the TPDOs)")
+    print(f"master hot path CPU per call (in-memory bus, emulated drives' poll excluded, min/median of "
+          f"{len(hot_read)} runs): "
+          f"read {hot_read[0] * 1e6:.1f}/{hot_read[len(hot_read) // 2] * 1e6:.1f} us   "
+          f"write {hot_write[0] * 1e6:.1f}/{hot_write[len(hot_write) // 2] * 1e6:.1f} us")
     print(f"CPU per SYNC, 4 drives, protocol only: ours {ours * 1e6:.0f} us   canopen LocalNode path "
           f"{theirs * 1e6:.0f} us   ({theirs / ours:.1f}x);  plant step + sensors {plant * 1e6:.0f} us")
     return 0

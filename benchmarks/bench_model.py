@@ -6,8 +6,9 @@ Prints, side by side:
   the reference path (``sdc_continuous`` + scipy.linalg.expm of the 8x8 block matrix),
   Euler, and the pieces (model terms, dynamics, FK, reference window); with the largest
   difference between the structured ZOH and expm over the sampled states;
-* offline simulation (``rtctrl simulate`` = :func:`rtctrl.compare.runner.run_controller`: the
-  daemon's loop on a simulated clock, sim drives, nonlinear plant, true-position sink) at the 2 ms period, as a multiple of real time, for the
+* offline simulation (``rtctrl simulate``; here :func:`rtctrl.compare.runner.run_controller`
+  over :func:`rtctrl.assembly.simulate`: the daemon's loop on a simulated clock, sim drives,
+  nonlinear plant, true-position sink) at the 2 ms period, as a multiple of real time, for the
   computed-torque placeholder and for the default controller.
 BLAS is pinned to one thread (threadpoolctl), as in the real-time process.
 
@@ -27,8 +28,8 @@ from threadpoolctl import threadpool_limits
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rtctrl import config  # noqa: E402
+from rtctrl.assembly import build_controller  # noqa: E402
 from rtctrl.compare.runner import run_controller  # noqa: E402
-from rtctrl.control.factory import build_controller  # noqa: E402
 from rtctrl.model import Robot  # noqa: E402
 from rtctrl.model.trajectory import Reference  # noqa: E402
 

@@ -78,7 +78,7 @@ def bench_writer(recs: np.ndarray, tmp: Path) -> Path:
     keep = None
     for compression, chunk_time in (("zstd", 0.5), ("zstd", 0.1), ("zstd", 1.0), ("none", 0.5)):
         path = tmp / f"w-{compression}-{chunk_time}.mcap"
-        r = Recorder(path, config={}, settings=RecordingConfig(chunk_time=chunk_time, compression=compression))
+        r = Recorder(path, config_doc={}, settings=RecordingConfig(chunk_time=chunk_time, compression=compression))
         times = np.empty(len(recs))
         clock = time.perf_counter
         t_all = clock()

@@ -1,7 +1,7 @@
 """Loop lateness with recording + telemetry on vs off, the in-process-thread variant, zenoh latency.
 
 One run, variants interleaved round by round, each the real loop
-(rtctrl.loop.runner.run, MonotonicClock, sim drives, the configured
+(rtctrl.assembly.Assembly.run, MonotonicClock, sim drives, the configured
 controller) at 500 Hz for ``--seconds``:
 
 * ``off``        no consumer at all (no recording, no telemetry);
@@ -42,6 +42,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -137,12 +138,31 @@ def barrage(endpoint: str, name: str, rate: float, stop, cpu: int | None) -> Non
 
 
 # ---------------------------------------------------------------------------- one loop run
+class EndOfRun:
+    """A record sink that stops the loop after ``n`` records: with the command plane on, the loop
+    holds the trajectory's end until a stop instead of ending there."""
+
+    def __init__(self, n: int, stop: Any) -> None:
+        self._left = n
+        self._stop = stop
+
+    def push(self, rec: np.void) -> None:
+        self._left -= 1
+        if self._left == 0:
+            self._stop.set("bench: run length reached")
+
+    def push_event(self, t: float, kind: str, text: str, data: dict | None = None) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def run_variant(variant: str, seconds: float, sub_endpoint: str, tmp: Path, ctx, nice: int,
                 rt: list[str]) -> dict:
-    from drivers import open_drives
-    from rtctrl.control.factory import build_controller
+    from rtctrl.assembly import Assembly
     from rtctrl.loop.clock import MonotonicClock
-    from rtctrl.loop.runner import run
+    from rtctrl.loop.runner import StopRequest
     from rtctrl.loop.sinks import ArraySink
 
     port = free_port()
@@ -154,18 +174,21 @@ def run_variant(variant: str, seconds: float, sub_endpoint: str, tmp: Path, ctx,
         f"telemetry.sidecar_nice={nice}", *rt,
         f"telemetry.enabled={'false' if variant == 'record-only' else 'true'}",
     ])
-    controller = build_controller(cfg)
-    drives = open_drives(cfg)
+    parts = Assembly(cfg, duration=seconds)
+    controller = parts.controller()
+    drives = parts.drives()
     array = ArraySink(int(seconds / cfg.loop.period) + 10)
     sinks: list = [array]
     side = thread = consumer = chan = None
     stop_barrage = ctx.Event()
     client = None
     record = None if variant == "telemetry-only" else tmp / f"{name}.mcap"
+    setup = dict(record_path=record, config_doc=cfg.to_dict(), run_info={"bench": variant},
+                 hist_bin=cfg.loop.hist_bin, hist_max=cfg.loop.hist_max, loop_cpu=cfg.loop.realtime.cpu)
     if variant.startswith("sidecar") or variant in EXTRA:
         from rtctrl.telemetry.sidecar import Sidecar
 
-        side = Sidecar(cfg, record_path=record, run_info={"bench": variant})
+        side = Sidecar(cfg.telemetry, cfg.recording, **setup)
         side.start()
         sinks.append(side.sink)
         if variant == "sidecar+cmd":
@@ -176,16 +199,19 @@ def run_variant(variant: str, seconds: float, sub_endpoint: str, tmp: Path, ctx,
             time.sleep(1.5)                       # client connected and firing before the loop starts
     elif variant == "thread":
         from rtctrl.telemetry.ring import Channel
-        from rtctrl.telemetry.sidecar import RingSink, _Consumer, _consume
+        from rtctrl.telemetry.sidecar import RingSink, _Consumer, _consume, _Setup
 
         chan = Channel.create(cfg.telemetry.ring_capacity)
-        consumer = _Consumer(chan, cfg, record, {"bench": variant})
+        consumer = _Consumer(chan, _Setup(cfg.telemetry, cfg.recording, **setup))
         thread = threading.Thread(target=_consume, args=(chan, consumer, [], os.getppid()), daemon=True)
         thread.start()
         sinks.append(RingSink(chan))
     time.sleep(0.5)                               # the subscriber's declaration reaches the publisher
-    result = run(cfg, clock=MonotonicClock(cfg.loop.spin), drives=drives, controller=controller, sinks=sinks,
-                 duration=seconds, commands=side if variant == "sidecar+cmd" else None)
+    stop = StopRequest()
+    if variant == "sidecar+cmd":                  # the command plane holds the loop past its length
+        sinks.append(EndOfRun(parts.n_cycles, stop))
+    result = parts.run(clock=MonotonicClock(cfg.loop.spin), drives=drives, controller=controller, sinks=sinks,
+                       stop=stop, commands=side if variant == "sidecar+cmd" else None)
     drives.shutdown()
     dropped = 0
     commands = None
@@ -211,7 +237,7 @@ def loop_side_cost() -> tuple[float, float]:
     """Seconds per RingSink.push and per empty Sidecar.poll_command (the loop's whole share)."""
     import timeit
 
-    from rtctrl.loop.record import new_records
+    from rtctrl.record import new_records
     from rtctrl.telemetry.commands import MAILBOX
     from rtctrl.telemetry.ring import Channel
     from rtctrl.telemetry.sidecar import RingSink

@@ -86,8 +86,6 @@ controller:                     # online law (rtctrl.control); Q_* are square ro
   solver: cholesky              # cholesky (normal equations) | qr (paper eqs. 39-41, Householder QR) | reduced (exact 2-forces-per-step reduction; 5x faster at N = 40); same optimum
   torque_limit: box             # box = box-constrained first move (exact, active set) falling back to saturate | saturate = uniform scaling (keeps the direction)
   box_max_iter: 8               # iterations, active-set budget of the box-constrained solve per cycle
-  divergence_innovation: 0.005  # m, |y - C x_hat| above this ...
-  divergence_cycles: 25         # cycles, ... for this many consecutive cycles (or any non-finite value) = estimator diverged
   tuned:                        # weights of kind mpc_tuned (found by the automatic search of rtctrl compare)
     q_yr: [1.0, 1.0]            # 1/m, diagonal of Q_yr of the tuned MPC (x, y)
     q_u: [0.003162, 0.003162, 0.003162, 0.003162]  # 1/(N m), diagonal of Q_u of the tuned MPC (drives 1..4); from `rtctrl compare --tune` (J = 2.18)
@@ -98,8 +96,9 @@ loop:
   overrun: catch_up             # catch_up = run late cycles back to back (plants stepped per cycle: sim, emulated); skip = jump to the next future deadline, count skipped (real drives)
   max_consecutive_misses: 5     # cycles, this many consecutive deadline misses -> safety stop
   stale_limit: 3                # cycles, feedback older than this on any drive -> safety stop
-  estimator_limit: 0.05         # m, |estimated - measured position| beyond this (or not finite) = estimator divergence
-  on_estimator_divergence: stop # stop = safety stop; warn = record one event and continue
+  divergence_limit: 0.005       # m, |estimated - measured tool position| beyond this ...
+  divergence_cycles: 25         # cycles, ... for this many consecutive cycles (a non-finite estimate at once) = estimator diverged
+  on_divergence: stop           # stop = safety stop; warn = one event, the diverged cycles counted, continue
   gc: disable                   # disable = collect, freeze, disable during the run; freeze = collect + freeze; default = untouched
   duration: null                # s, run length; null = until the trajectory ends
   hist_bin: 1.0e-05             # s, lateness histogram bin width

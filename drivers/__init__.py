@@ -1,46 +1,30 @@
 """Drive abstraction: lifecycle, feedback, backends chosen by name.
 
-``open_drives(cfg)`` returns an UNCONFIGURED :class:`drivers.base.DriveSet`
-for ``cfg.drives.backend``; backends are imported only when chosen (a lazy
-registry, like python-can's ``interface=``)::
+``open_drives(settings, wiring)`` returns an UNCONFIGURED
+:class:`drivers.base.DriveSet` of ``settings.backend``; backends are imported
+only when chosen (:mod:`drivers.registry`). The composition root
+(:mod:`rtctrl.assembly`) builds the wiring (period, torque limit, plant
+factory, emulated peers)::
 
-    drives = open_drives(cfg)
+    drives = open_drives(cfg.drives, DriveWiring(period=Ts, torque_limit=u_max, plant_factory=...))
     drives.configure(); drives.activate()
-    fb = drives.read(); drives.write(u)      # once per cycle
+    fb = drives.read(); drives.write(u)      # once per cycle (RT-safe)
     drives.shutdown()
 """
 from __future__ import annotations
 
-import importlib
-from typing import Any, Callable
+from typing import TYPE_CHECKING
 
-from drivers.base import DriveSet, DriveState, Feedback
-from rtctrl.errors import ConfigError
+from drivers.base import DriveSet, DriveState, DriveWiring, Feedback
+from drivers.registry import BACKENDS, backend_class
 
-#: backend name -> "module:class"; the class has ``from_config(cfg, plant_factory)``.
-BACKENDS: dict[str, str] = {
-    "sim": "sim_hw.sim_drive:SimDriveSet",
-    "canopen402": "drivers.canopen402:CiA402DriveSet",
-}
+if TYPE_CHECKING:
+    from drivers.settings import DrivesConfig
 
 
-def backend_class(name: str) -> type[DriveSet]:
-    """Import and return the DriveSet class registered as ``name``."""
-    try:
-        target = BACKENDS[name]
-    except KeyError:
-        raise ConfigError("drives.backend", f"unknown backend {name!r} (known: {', '.join(BACKENDS)})") from None
-    module, _, cls = target.partition(":")
-    return getattr(importlib.import_module(module), cls)
+def open_drives(settings: DrivesConfig, wiring: DriveWiring) -> DriveSet:
+    """The UNCONFIGURED drive set of ``settings.backend`` (:class:`ConfigError` for an unknown one). Not RT."""
+    return backend_class(settings.backend).open(settings, wiring)
 
 
-def open_drives(cfg: Any, plant_factory: Callable[[], Any] | None = None) -> DriveSet:
-    """The UNCONFIGURED drive set of ``cfg.drives.backend``.
-
-    ``plant_factory()`` builds the simulated plant (sim backend, or the
-    emulated drives of ``drives.emulate``); default: the plant of ``cfg``.
-    """
-    return backend_class(cfg.drives.backend).from_config(cfg, plant_factory)
-
-
-__all__ = ["BACKENDS", "DriveSet", "DriveState", "Feedback", "backend_class", "open_drives"]
+__all__ = ["BACKENDS", "DriveSet", "DriveState", "DriveWiring", "Feedback", "backend_class", "open_drives"]

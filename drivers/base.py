@@ -29,11 +29,16 @@ from __future__ import annotations
 import time
 from abc import ABC, abstractmethod
 from collections import deque
+from dataclasses import dataclass
 from enum import IntEnum
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
 from rtctrl.errors import DriveError, DriveStateError
+
+if TYPE_CHECKING:
+    from drivers.settings import DrivesConfig
 
 #: Event codes a backend appends to ``DriveSet.events``. The first four are
 #: faults (the loop's supervisor stops on them); the others are information.
@@ -78,18 +83,41 @@ class Feedback:
         self.t = 0.0
 
 
+@dataclass(frozen=True)
+class DriveWiring:
+    """What the composition root hands a backend besides its ``drives`` settings.
+
+    ``period`` s is the control period (= SYNC period), ``torque_limit`` N m the
+    command clip (robot.u_max). ``plant_factory()`` builds the simulated plant
+    (sim backend, at configure()). ``bus`` is an open python-can bus to use instead
+    of opening ``drives.interface/channel`` (not closed by the drive set). ``peer``
+    is an in-process bus peer with ``poll()`` / ``stop()`` (inline emulated drives:
+    stopped after configuration, polled right after each SYNC). ``owned`` objects
+    are ``close()``d at shutdown.
+    """
+
+    period: float
+    torque_limit: float
+    plant_factory: Callable[[], Any] | None = None
+    bus: Any = None
+    peer: Any = None
+    owned: tuple[Any, ...] = ()
+
+
 class DriveSet(ABC):
     """A set of ``n`` torque drives with an explicit lifecycle (template methods).
 
-    Public methods check the lifecycle and call the backend's ``_configure``,
-    ``_activate``, ``_deactivate``, ``_read``, ``_write``, ``_quick_stop``,
-    ``_fault_reset``, ``_shutdown``. RT-safe: ``read``, ``write``, ``quick_stop``.
+    A backend is built by :meth:`open` (``drivers.open_drives`` picks the class
+    by ``drives.backend``). Public methods check the lifecycle and call the
+    backend's ``_configure``, ``_activate``, ``_deactivate``, ``_read``, ``_write``,
+    ``_quick_stop``, ``_fault_reset``, ``_shutdown``. RT-safe: ``read``, ``write``,
+    ``quick_stop``; the others are not.
 
     ``events`` is a bounded deque of ``(t, code, text)`` (codes ``EV_*``) the
     loop drains with ``popleft``; the oldest are dropped when it is full.
     """
 
-    def __init__(self, n: int, torque_limit: float, *, clock=time.monotonic) -> None:
+    def __init__(self, n: int, torque_limit: float, *, clock: Callable[[], float] = time.monotonic) -> None:
         self.n = n
         self.torque_limit = float(torque_limit)
         self.feedback = Feedback(n)
@@ -98,9 +126,15 @@ class DriveSet(ABC):
         self._state = DriveState.UNCONFIGURED
         self._u = np.zeros(n)
 
+    @classmethod
+    @abstractmethod
+    def open(cls, settings: DrivesConfig, wiring: DriveWiring) -> DriveSet:
+        """The UNCONFIGURED drive set of ``settings`` wired as ``wiring`` says (not RT)."""
+
     # ------------------------------------------------------------------ lifecycle
     @property
     def state(self) -> DriveState:
+        """The lifecycle state (RT-safe)."""
         return self._state
 
     def configure(self) -> None:
@@ -178,10 +212,10 @@ class DriveSet(ABC):
         finally:
             self._set_state(DriveState.SHUTDOWN)
 
-    def __enter__(self) -> "DriveSet":
+    def __enter__(self) -> DriveSet:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.shutdown()
 
     # ------------------------------------------------------------------ helpers

@@ -12,8 +12,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rtctrl.schema import setting
+from drivers.registry import BACKENDS
 from rtctrl.errors import ConfigError
+from rtctrl.schema import setting
 
 
 @dataclass(frozen=True)
@@ -21,7 +22,7 @@ class DrivesConfig:
     """Drive backend, CAN bus, CANopen node parameters and fault detection limits."""
 
     backend: str = setting("sim", doc="drive backend: sim = in-process plant; canopen402 = CiA 402 drives over CAN",
-                           choices=("sim", "canopen402"))
+                           choices=tuple(BACKENDS))
     interface: str = setting("virtual", doc="python-can interface name (virtual, socketcan, pcan, kvaser, ...)")
     channel: str = setting("rtctrl0", doc="python-can channel (virtual: any name shared by the bus peers; "
                            "socketcan: can0, ...)")

@@ -18,6 +18,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
+import re
+import stat
 import types
 import typing
 from dataclasses import dataclass, field
@@ -75,6 +78,88 @@ def _plain(value: Any) -> Any:
     return value
 
 
+# --------------------------------------------------------------------------- YAML
+#: Largest configuration file read (bytes): a configuration is a few kB.
+MAX_FILE_BYTES = 1 << 20
+#: Deepest nesting of mappings / lists accepted (the schema needs 3).
+MAX_DEPTH = 16
+
+# YAML 1.1 reads 1e-3 (no dot) as a string; a configuration means the number.
+_FLOAT = re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                        |[-+]?\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                        |[-+]?\.(?:inf|Inf|INF)
+                        |\.(?:nan|NaN|NAN))$""", re.X)
+
+
+_SafeLoader: Any = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml when present: 10x faster
+
+
+class _ConfigLoader(_SafeLoader):  # type: ignore[misc, valid-type]
+    """The safe YAML loader for configurations: ``1e-3`` is a float and a duplicate key is
+    refused (aliases and deep nesting are refused before, by :func:`_check_events`)."""
+
+    def construct_mapping(self, node: Any, deep: bool = False) -> Any:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if key in seen or key == "<<":
+                what = "merge keys (<<) are" if key == "<<" else f"duplicate key {key!r} is"
+                raise yaml.YAMLError(f"line {key_node.start_mark.line + 1}: {what} not allowed")
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+_ConfigLoader.add_implicit_resolver("tag:yaml.org,2002:float", _FLOAT, list("-+0123456789."))
+
+
+def _check_events(text: str) -> None:
+    """Refuse aliases (a billion-laughs file never expands) and nesting deeper than
+    :data:`MAX_DEPTH` (no recursion bomb), from the parser's events, before anything is built."""
+    depth = 0
+    for event in yaml.parse(text, Loader=_SafeLoader):
+        if isinstance(event, yaml.AliasEvent):
+            raise yaml.YAMLError(f"line {event.start_mark.line + 1}: YAML aliases (*{event.anchor}) are not "
+                                 "allowed in a configuration")
+        if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+            depth += 1
+            if depth > MAX_DEPTH:
+                raise yaml.YAMLError(f"line {event.start_mark.line + 1}: nested deeper than {MAX_DEPTH} levels")
+        elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+            depth -= 1
+
+
+def parse_yaml(text: str, where: str) -> Any:
+    """Parse configuration YAML ``text`` (``where`` names it in errors) with :class:`_ConfigLoader`."""
+    try:
+        _check_events(text)
+        return yaml.load(text, Loader=_ConfigLoader)   # noqa: S506 - a SafeLoader
+    except (yaml.YAMLError, ValueError, RecursionError) as exc:
+        raise ConfigError("", f"{where}: invalid YAML: {exc}".replace("\n", " ")) from None
+
+
+def read_text(path: str | Path) -> str:
+    """The text of a configuration file: a regular file of at most :data:`MAX_FILE_BYTES`, UTF-8."""
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except OSError as exc:
+        raise ConfigError("", f"cannot read config file {p}: {exc.strerror}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError("", f"cannot read config file {p}: not a regular file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise ConfigError("", f"config file {p} is {st.st_size} bytes, more than {MAX_FILE_BYTES}")
+    try:
+        with open(p, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError("", f"cannot read config file {p}: {exc.strerror}") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError("", f"{p}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start})") from None
+
+
 # --------------------------------------------------------------------------- loading
 def default() -> Config:
     """The built-in defaults (identical to ``config/default.yaml``)."""
@@ -93,14 +178,7 @@ def load(path: str | Path | None, overrides: Iterable[str] = ()) -> Config:
     data: dict[str, Any] = {}
     if path is not None:
         p = Path(path)
-        try:
-            text = p.read_text()
-        except OSError as exc:
-            raise ConfigError("", f"cannot read config file {p}: {exc.strerror}") from None
-        try:
-            loaded = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise ConfigError("", f"{p}: invalid YAML: {exc}".replace("\n", " ")) from None
+        loaded = parse_yaml(read_text(p), str(p))
         if loaded is None:
             loaded = {}
         if not isinstance(loaded, dict):
@@ -113,14 +191,36 @@ def load(path: str | Path | None, overrides: Iterable[str] = ()) -> Config:
     return cfg
 
 
+def with_value(cfg: Config, key: str, value: Any, label: str = "") -> Config:
+    """``cfg`` with the dotted ``key`` set to ``value``, validated as a ``--set`` would be.
+
+    ``label`` names the value in an error instead of the key (a command-line option such
+    as ``--duration``).
+    """
+    data = cfg.to_dict()
+    node = data
+    *parents, leaf = key.split(".")
+    for part in parents:
+        node = node[part]
+    node[leaf] = value
+    try:
+        new = _build(Config, data, "")
+        _check_whole(new)
+    except ConfigError as exc:
+        if label and exc.key == key:
+            raise ConfigError(label, exc.reason) from None
+        raise
+    return new
+
+
 def _apply_override(data: dict[str, Any], item: str) -> None:
     key, sep, raw = item.partition("=")
     key = key.strip()
     if not sep or not key:
         raise ConfigError(key or item, f"override must look like key.path=value, got {item!r}")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError:
+        value = parse_yaml(raw, key) if raw.strip() else ""
+    except ConfigError:
         value = raw
     parts = key.split(".")
     node = data
@@ -239,7 +339,7 @@ def _check_whole(cfg: Config) -> None:
     except RtctrlError as exc:
         raise ConfigError("trajectory", f"leaves the workspace: {exc}") from None
     try:
-        check_bus(cfg)
+        check_bus(cfg.drives, cfg.loop.period)
     except RtctrlError as exc:
         raise ConfigError("loop.period", str(exc)) from None
 

@@ -53,10 +53,6 @@ class ControlError(RtctrlError):
     """An online control law cannot produce a command."""
 
 
-class EstimatorDivergedError(ControlError):
-    """The state estimate left its plausible region."""
-
-
 class DriveError(RtctrlError):
     """A drive or the drive bus misbehaved."""
 
@@ -73,9 +69,17 @@ class BusConfigError(DriveError):
     """The bus cannot carry the configured traffic (frames per cycle vs bitrate)."""
 
 
-class DriveTimeoutError(DriveError):
-    """A drive did not answer in time (SDO, heartbeat, TPDO)."""
+class DriveTimeoutError(DriveError, TimeoutError):
+    """A drive did not answer in time (SDO, heartbeat, TPDO); also a builtin :class:`TimeoutError`."""
 
 
 class RecordingError(RtctrlError):
     """A recording cannot be written, read or recovered."""
+
+
+class TelemetryError(RtctrlError):
+    """The telemetry / recording sidecar or its zenoh session failed."""
+
+
+class CommandError(RtctrlError, ValueError):
+    """A command-plane request failed validation; ``str()`` is the reply text."""

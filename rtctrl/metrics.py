@@ -5,7 +5,7 @@ One function, :func:`tracking_metrics`, serves the comparison
 (:func:`format_table` is their text table; :func:`disturbance_window` gives the
 phases of a configuration).
 It reads the fields ``cycle``, ``y``, ``r`` and ``u`` of records of
-:data:`rtctrl.loop.record.CYCLE_DTYPE` (any structured array with those
+:data:`rtctrl.record.CYCLE_DTYPE` (any structured array with those
 fields works). Not RT-safe (allocates; meant for after a run).
 
 Definitions (K records, cycle k at time t_k = k * period unless times are given; e_k = p_k - r_k with

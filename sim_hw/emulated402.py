@@ -17,7 +17,15 @@ mapping and EMCY on faults. The cyclic frames (SYNC, RPDO, TPDO, heartbeat)
 are handled here directly with ``struct`` - ``LocalNode``'s own PDO / NMT /
 heartbeat machinery (dispatch through ``Network.notify``, one python-can
 periodic task per heartbeat) is left out because it costs several times more
-CPU per cycle.
+CPU per cycle: each ``LocalNode`` is associated (``associate_network``, its
+public API) with a small network adapter that sends through the emulator,
+subscribes nothing and gives its heartbeat producer a task that never sends.
+COB-IDs and NMT codes: :mod:`drivers.canopen402.protocol`.
+
+The cyclic methods (:meth:`Emulated402Drives.poll`, :meth:`~Emulated402Drives.handle`,
+:meth:`~Emulated402Drives.on_sync`) do no I/O beyond the bus frames, take no lock
+of their own and do not log, so the master may call ``poll()`` inside its cycle (inline
+emulation); the SDO / NMT handling they dispatch to is configuration-time work.
 
 Timing (one SYNC = one control period, the same as the ``sim`` backend)::
 
@@ -40,33 +48,47 @@ import math
 import struct
 import threading
 import time
-from typing import Any, Callable, Iterable
+from typing import TYPE_CHECKING, Any, Callable, Iterable, cast
 
 import can
 import numpy as np
-from canopen import LocalNode
+from canopen import LocalNode, Network
 from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError
 
 from drivers.canopen402 import objects as ob
-from drivers.canopen402.state402 import STATUSWORD, S402, device_transition
+from drivers.canopen402 import protocol as pr
+from drivers.canopen402.state402 import QS_OPTIONS_TO_DISABLED, STATUSWORD, S402, device_transition
 from sim_hw.faults import DELAY, DROP, SEND, FaultInjector
 
+if TYPE_CHECKING:
+    from drivers.settings import DrivesConfig
+
 _EMCY = struct.Struct("<HB5x")
-_U32 = struct.Struct("<L")
 _TWO_PI = 2.0 * math.pi
+_ERR_REG_PDO_LENGTH = pr.ERR_REG_GENERIC | pr.ERR_REG_COMMUNICATION
 
-NMT_BOOT, NMT_STOPPED, NMT_OPERATIONAL, NMT_PRE_OPERATIONAL = 0, 4, 5, 127
-_NMT_TARGET = {0x01: NMT_OPERATIONAL, 0x02: NMT_STOPPED, 0x80: NMT_PRE_OPERATIONAL}
 
-#: SDO abort codes (CiA 301)
-ABORT_NOT_MAPPABLE = 0x06040041
-ABORT_PDO_LENGTH = 0x06040042
-ABORT_VALUE_RANGE = 0x06090030
+class _NoTask:
+    """A periodic task that never sends (see :class:`_Tx`)."""
+
+    def stop(self) -> None:
+        pass
+
+    def update(self, data: Any) -> None:
+        pass
 
 
 class _Tx:
-    """What ``LocalNode``'s SDO server needs of a network: send_message (muted while silenced)."""
+    """The network ``LocalNode`` is associated with (``LocalNode.associate_network``).
+
+    ``send_message`` goes out through the emulator (muted while the node is
+    silenced). ``subscribe`` does nothing: :meth:`Emulated402Drives.handle`
+    dispatches the frames itself. ``send_periodic`` returns a task that never
+    sends: the heartbeat is produced by the emulator's cyclic code, so
+    ``LocalNode``'s own producer (a python-can periodic task its NMT slave starts
+    on a write to 0x1017) stays off.
+    """
 
     def __init__(self, owner: "Emulated402Drives", node_id: int) -> None:
         self._owner = owner
@@ -74,6 +96,12 @@ class _Tx:
 
     def send_message(self, can_id: int, data: Any, remote: bool = False) -> None:
         self._owner._send(self._node_id, can_id, bytes(data))
+
+    def send_periodic(self, can_id: int, data: Any, period: float, remote: bool = False) -> _NoTask:
+        return _NoTask()
+
+    def subscribe(self, can_id: int, callback: Callable[..., None]) -> None:
+        pass
 
 
 class _Pdo:
@@ -89,7 +117,7 @@ class _Pdo:
         self.fields: tuple[int, ...] = ()
         self.countdown = 1
         self.latched: bytes | None = None
-        self.msg: can.Message | None = None
+        self.msg = can.Message(is_extended_id=False)    # the TPDO frame, rebuilt by EmulatedDrive.reload()
 
 
 class EmulatedDrive:
@@ -103,25 +131,25 @@ class EmulatedDrive:
         self.rpdo = [_Pdo() for _ in range(ob.N_PDO)]
         self.tpdo = [_Pdo() for _ in range(ob.N_PDO)]
         self.held: list[can.Message] = []     # TPDOs delayed to the next SYNC
-        self.hb_msg = can.Message(arbitration_id=0x700 + node_id, data=[0], is_extended_id=False)
-        self.emcy_msg = can.Message(arbitration_id=0x80 + node_id, data=bytes(8), is_extended_id=False)
+        self.next_hb = 0.0                    # time of the next heartbeat (s, on the owner's clock)
+        self.hb_msg = can.Message(arbitration_id=pr.COB_HEARTBEAT + node_id, data=[pr.NMT_BOOT_UP],
+                                  is_extended_id=False)
+        self.emcy_msg = can.Message(arbitration_id=pr.COB_EMCY + node_id, data=bytes(8), is_extended_id=False)
         self.reset_application()
 
     # ------------------------------------------------------------------ OD / reset
     def reset_application(self) -> None:
         """Power-on / NMT reset node: a fresh object dictionary, 402 state SWITCH ON DISABLED."""
         self.local = LocalNode(self.node_id, ob.build_od(self.node_id, **self._od_kwargs))
-        # The heartbeat is produced by our cyclic code; LocalNode's own producer
-        # (a python-can periodic task started by a write to 0x1017) stays off.
-        self.local._write_callbacks.remove(self.local.nmt.on_write)
-        self.local.sdo.network = _Tx(self._owner, self.node_id)
+        # _Tx provides the part of canopen.Network that LocalNode uses (send_message, send_periodic, subscribe)
+        self.local.associate_network(cast(Network, _Tx(self._owner, self.node_id)))
         self.local.add_read_callback(self._on_read)
         self.local.add_write_callback(self._on_write)
         self.state = S402.SWITCH_ON_DISABLED        # transitions 0, 1 at power-up
         self.controlword = self.prev_cw = 0
         self.target = 0
-        self.mode = self.mode_display = 0
-        self.error_code = self.error_register = 0
+        self.mode = self.mode_display = ob.MODE_NONE
+        self.error_code = self.error_register = pr.EMCY_NO_ERROR
         self.position = self.velocity = self.torque_raw = 0
         self.statusword = STATUSWORD[self.state]
         self.reset_communication()
@@ -129,11 +157,11 @@ class EmulatedDrive:
     def reset_communication(self) -> None:
         """NMT reset communication: communication objects (0x1000-0x1FFF) back to defaults."""
         store = self.local.data_store
-        for index in [i for i in store if 0x1000 <= i < 0x2000]:
+        for index in [i for i in store if i in ob.COMMUNICATION_AREA]:
             del store[index]
-        self.nmt = NMT_PRE_OPERATIONAL
+        self.nmt = pr.NMT_PRE_OPERATIONAL
         self.pdo_dirty = True
-        self._reload()
+        self.reload()
 
     def _obj(self, index: int, sub: int = 0) -> Any:
         obj = self.local.object_dictionary[index]
@@ -143,10 +171,10 @@ class EmulatedDrive:
         """Current value of an object (any integer type, despite the name)."""
         return self._obj(index, sub).decode_raw(self.local.get_data(index, sub))
 
-    def _reload(self) -> None:
-        """Re-read the parameters the cyclic path caches (after SDO writes)."""
+    def reload(self) -> None:
+        """Re-read the parameters the cyclic path caches (after SDO writes or direct data-store edits)."""
         self.hb_period = self._u32(ob.HEARTBEAT_TIME) / 1000.0
-        self.sync_cob = self._u32(ob.COB_ID_SYNC) & 0x7FF
+        self.sync_cob = self._u32(ob.COB_ID_SYNC) & pr.COB_ID_MASK
         self.rated = self._u32(ob.RATED_TORQUE) / 1000.0
         self.max_torque = self._u32(ob.MAX_TORQUE)
         cpr = self._u32(ob.ENCODER_RESOLUTION, 1) / max(self._u32(ob.ENCODER_RESOLUTION, 2), 1)
@@ -155,12 +183,12 @@ class EmulatedDrive:
         for kind, pdos in ((ob.RPDO_COMM, self.rpdo), (ob.TPDO_COMM, self.tpdo)):
             for i, pdo in enumerate(pdos):
                 cob = self._u32(kind + i, 1)
-                pdo.cob_id = cob & 0x7FF
-                pdo.enabled = not cob & ob.PDO_DISABLED
+                pdo.cob_id = cob & pr.COB_ID_MASK
+                pdo.enabled = not cob & pr.PDO_DISABLED
                 pdo.trans_type = self._u32(kind + i, 2)
                 pdo.countdown = max(pdo.trans_type, 1)
-                mapping = tuple(self._entry(kind + 0x200 + i, s)
-                                for s in range(1, self._u32(kind + 0x200 + i, 0) + 1))
+                table = kind + ob.PDO_MAP_OFFSET + i
+                mapping = tuple(self._entry(table, s) for s in range(1, self._u32(table, 0) + 1))
                 pdo.codec = ob.pdo_struct(mapping)
                 pdo.fields = tuple(m[0] for m in mapping)
                 pdo.latched = None
@@ -170,8 +198,7 @@ class EmulatedDrive:
         self._owner._index_cob_ids()
 
     def _entry(self, index: int, sub: int) -> tuple[int, int, int]:
-        v = self._u32(index, sub)
-        return v >> 16, (v >> 8) & 0xFF, v & 0xFF
+        return ob.split_map_entry(self._u32(index, sub))
 
     # ------------------------------------------------------------------ SDO callbacks
     def _on_read(self, index: int, subindex: int, od: Any) -> int | None:
@@ -187,30 +214,30 @@ class EmulatedDrive:
             allowed = ob.RPDO_MAPPABLE if index < ob.TPDO_MAP else ob.TPDO_MAPPABLE
             if subindex == 0:
                 entries = [self._entry(index, s) for s in range(1, value + 1)]
-                if sum(e[2] for e in entries) > 64:
-                    raise SdoAbortedError(ABORT_PDO_LENGTH)
+                if sum(e[2] for e in entries) > pr.PDO_MAX_BITS:
+                    raise SdoAbortedError(pr.ABORT_PDO_LENGTH)
             elif value:
-                obj, bits = value >> 16, value & 0xFF
+                obj, sub, bits = ob.split_map_entry(value)
                 if obj not in allowed or obj not in self.local.object_dictionary \
-                        or len(self._obj(obj, (value >> 8) & 0xFF)) != bits:
-                    raise SdoAbortedError(ABORT_NOT_MAPPABLE)
+                        or len(self._obj(obj, sub)) != bits:
+                    raise SdoAbortedError(pr.ABORT_NOT_MAPPABLE)
         elif index in (ob.RPDO_COMM, ob.RPDO_COMM + 1, ob.TPDO_COMM, ob.TPDO_COMM + 1):
-            if subindex == 2 and value > 240:
-                raise SdoAbortedError(ABORT_VALUE_RANGE)     # only synchronous PDOs
+            if subindex == 2 and value > pr.TRANS_SYNC_MAX:
+                raise SdoAbortedError(pr.ABORT_VALUE_RANGE)  # only synchronous PDOs
         elif index == ob.CONTROLWORD:
             self.controlword = value
         elif index == ob.TARGET_TORQUE:
             self.target = value
         elif index == ob.MODE:
             self.set_mode(value)
-        if 0x1000 <= index < 0x2000 or index in (ob.RATED_TORQUE, ob.MAX_TORQUE, ob.ENCODER_RESOLUTION,
+        if index in ob.COMMUNICATION_AREA or index in (ob.RATED_TORQUE, ob.MAX_TORQUE, ob.ENCODER_RESOLUTION,
                                                   ob.QUICK_STOP_OPTION):
-            self.pdo_dirty = True          # applied by _reload() after the store (callbacks run first)
+            self.pdo_dirty = True          # applied by reload() after the store (callbacks run first)
 
     def set_mode(self, mode: int) -> None:
         """Modes of operation 0x6060; the display 0x6061 follows for the supported modes (0, 10)."""
         self.mode = mode
-        self.mode_display = mode if mode in (0, ob.MODE_CST) else self.mode_display
+        self.mode_display = mode if mode in (ob.MODE_NONE, ob.MODE_CST) else self.mode_display
 
     # ------------------------------------------------------------------ cyclic
     def latch(self) -> None:
@@ -232,14 +259,14 @@ class EmulatedDrive:
         """Automatic transitions of the previous SYNC's state, then the controlword's transition."""
         if self.state == S402.FAULT_REACTION_ACTIVE:
             self.state = S402.FAULT                                   # 14
-        elif self.state == S402.QUICK_STOP_ACTIVE and 1 <= self.qs_option <= 4:
+        elif self.state == S402.QUICK_STOP_ACTIVE and self.qs_option in QS_OPTIONS_TO_DISABLED:
             self.state = S402.SWITCH_ON_DISABLED                      # 12 (stopped: torque is off)
         cw = self.controlword
         new = device_transition(self.state, cw, self.prev_cw)
         self.prev_cw = cw
         if self.state == S402.FAULT and new != S402.FAULT:
-            self.error_code = self.error_register = 0
-            self._owner._send(self.node_id, self.emcy_msg.arbitration_id, _EMCY.pack(0, 0))  # error reset
+            self.error_code = self.error_register = pr.EMCY_NO_ERROR
+            self._owner._send(self.node_id, self.emcy_msg.arbitration_id, _EMCY.pack(pr.EMCY_NO_ERROR, 0))
         self.state = new
 
     def fault(self, code: int, register: int) -> None:
@@ -252,7 +279,7 @@ class EmulatedDrive:
         """N m this drive applies over the coming period (none unless NMT operational, OPERATION
         ENABLED and in mode 10)."""
         if (self.state != S402.OPERATION_ENABLED or self.mode_display != ob.MODE_CST
-                or self.nmt != NMT_OPERATIONAL):
+                or self.nmt != pr.NMT_OPERATIONAL):
             return 0.0
         t = max(-self.max_torque, min(self.max_torque, self.target))
         return t * self.rated * 1e-3
@@ -289,12 +316,14 @@ class Emulated402Drives:
         self.plant = plant
         self.faults = faults
         self._clock = clock
-        kwargs = {} if bitrate is None else {"bitrate": bitrate}
-        self.bus = bus if bus is not None else can.Bus(interface=interface, channel=channel, **kwargs)
+        if bus is None:
+            bus = (can.Bus(interface=interface, channel=channel) if bitrate is None
+                   else can.Bus(interface=interface, channel=channel, bitrate=bitrate))
+        self.bus = bus
         od_kwargs = dict(rated_torque=rated_torque, counts_per_rev=counts_per_rev, heartbeat=heartbeat,
                          max_torque_permille=min(65535, round(max_torque / rated_torque * 1000)))
         self._rx: dict[int, tuple[EmulatedDrive, _Pdo]] = {}
-        self._sync_cob = 0x80
+        self._sync_cob = pr.COB_SYNC
         self.nodes: list[EmulatedDrive] = []
         self.nodes = [EmulatedDrive(self, nid, i, od_kwargs) for i, nid in enumerate(node_ids)]
         self._by_id = {d.node_id: d for d in self.nodes}
@@ -308,7 +337,7 @@ class Emulated402Drives:
         now = clock()
         for d in self.nodes:
             d.next_hb = now
-            self._send(d.node_id, d.hb_msg.arbitration_id, b"\x00")      # boot-up
+            self._send(d.node_id, d.hb_msg.arbitration_id, bytes([pr.NMT_BOOT_UP]))
 
     # ------------------------------------------------------------------ serving
     def start(self) -> None:
@@ -318,6 +347,11 @@ class Emulated402Drives:
         self._stop.clear()
         self._thread = threading.Thread(target=self._serve, name="emulated402", daemon=True)
         self._thread.start()
+
+    @property
+    def serving(self) -> bool:
+        """True while the background thread of :meth:`start` serves the bus."""
+        return self._thread is not None and self._thread.is_alive()
 
     def stop(self) -> None:
         """Stop the background thread (frames then wait for :meth:`poll`)."""
@@ -372,40 +406,41 @@ class Emulated402Drives:
         hit = self._rx.get(cid)
         if hit is not None:
             node, pdo = hit
-            if node.nmt != NMT_OPERATIONAL:
+            if node.nmt != pr.NMT_OPERATIONAL:
                 return
-            if len(msg.data) < pdo.codec.size:      # CiA 301: not processed, EMCY 0x8210 (length error)
-                self._send(node.node_id, node.emcy_msg.arbitration_id, _EMCY.pack(0x8210, 0x11))
+            if len(msg.data) < pdo.codec.size:      # CiA 301: not processed, EMCY length error
+                self._send(node.node_id, node.emcy_msg.arbitration_id,
+                           _EMCY.pack(pr.EMCY_PDO_LENGTH, _ERR_REG_PDO_LENGTH))
                 return
             pdo.latched = bytes(msg.data)
         elif cid == self._sync_cob:
             self.on_sync()
-        elif cid == 0:
-            self._nmt(msg.data[0], msg.data[1] if len(msg.data) > 1 else 0)
+        elif cid == pr.COB_NMT:
+            self._nmt(msg.data[0], msg.data[1] if len(msg.data) > 1 else pr.NMT_ALL_NODES)
             self._heartbeats(self._clock())
-        elif 0x600 < cid < 0x680:
-            node = self._by_id.get(cid - 0x600)
-            if node is not None:
-                node.local.sdo.on_request(cid, msg.data, msg.timestamp)
-                if node.pdo_dirty:
-                    node._reload()
+        elif pr.COB_SDO_RX < cid <= pr.COB_SDO_RX + pr.MAX_NODE_ID:
+            server = self._by_id.get(cid - pr.COB_SDO_RX)
+            if server is not None:
+                server.local.sdo.on_request(cid, msg.data, msg.timestamp)
+                if server.pdo_dirty:
+                    server.reload()
 
     def _index_cob_ids(self) -> None:
         self._rx = {p.cob_id: (d, p) for d in self.nodes for p in d.rpdo if p.enabled}
-        self._sync_cob = self.nodes[0].sync_cob if self.nodes else 0x80
+        self._sync_cob = self.nodes[0].sync_cob if self.nodes else pr.COB_SYNC
 
     def _nmt(self, command: int, target: int) -> None:
         for d in self.nodes:
-            if target not in (0, d.node_id):
+            if target not in (pr.NMT_ALL_NODES, d.node_id):
                 continue
             if d.pdo_dirty:
-                d._reload()
-            if command in _NMT_TARGET:
-                d.nmt = _NMT_TARGET[command]
+                d.reload()
+            if command in pr.NMT_TARGET_STATE:
+                d.nmt = pr.NMT_TARGET_STATE[command]
                 d.next_hb = self._clock()       # report the new state with the next heartbeat check, at once
-            elif command in (0x81, 0x82):
-                d.reset_application() if command == 0x81 else d.reset_communication()
-                self._send(d.node_id, d.hb_msg.arbitration_id, b"\x00")   # boot-up
+            elif command in (pr.NMT_RESET_NODE, pr.NMT_RESET_COMMUNICATION):
+                d.reset_application() if command == pr.NMT_RESET_NODE else d.reset_communication()
+                self._send(d.node_id, d.hb_msg.arbitration_id, bytes([pr.NMT_BOOT_UP]))
                 d.next_hb = self._clock()
                 self._index_cob_ids()
 
@@ -435,7 +470,7 @@ class Emulated402Drives:
             for msg in d.held:
                 self._send_msg(d.node_id, msg)
             d.held.clear()
-            if d.nmt == NMT_OPERATIONAL:
+            if d.nmt == pr.NMT_OPERATIONAL:
                 d.latch()
             d.advance_state()
             if faults is not None:
@@ -454,7 +489,7 @@ class Emulated402Drives:
             d.velocity = round(velocities[i] * d.counts_per_rad)
             d.torque_raw = round(applied[i] / d.rated * 1000.0) if u[i] != 0.0 else 0
             d.statusword = STATUSWORD[d.state]
-            if d.nmt != NMT_OPERATIONAL:
+            if d.nmt != pr.NMT_OPERATIONAL:
                 continue
             action = None                   # one fault decision per node and SYNC, for all its TPDOs
             for pdo in d.tpdo:
@@ -481,9 +516,10 @@ class Emulated402Drives:
         self.sync_time = time.perf_counter() - t0
 
 
-def from_config(drives_cfg: Any, plant: Any, *, max_torque: float, faults: FaultInjector | None = None,
+def from_config(drives_cfg: DrivesConfig, plant: Any, *, max_torque: float, faults: FaultInjector | None = None,
                 clock: Callable[[], float] = time.monotonic) -> Emulated402Drives:
-    """Emulated drives matching a ``drives`` config section (same channel, node ids, scaling)."""
+    """Emulated drives matching a ``drives`` config section (same channel, node ids, scaling); ``max_torque``
+    N m is their power-on max torque 0x6072. Booted, not yet served (:meth:`Emulated402Drives.start`)."""
     return Emulated402Drives(plant, channel=drives_cfg.channel, interface=drives_cfg.interface,
                              node_ids=drives_cfg.node_ids, rated_torque=drives_cfg.rated_torque,
                              counts_per_rev=drives_cfg.counts_per_rev, heartbeat=drives_cfg.heartbeat_producer,

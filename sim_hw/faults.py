@@ -22,6 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from drivers.canopen402.protocol import EMCY_OVER_CURRENT, ERR_REG_CURRENT, ERR_REG_GENERIC
+
 SEND, DROP, DELAY = 0, 1, 2
 _ALL = 0  # key of a bus-wide silence
 
@@ -35,10 +37,11 @@ class FaultInjector:
         self._drop: dict[int, int] = {}
         self._delay: dict[int, int] = {}
         self._silent: dict[int, int | None] = {}
-        self._noise: dict[int, list] = {}
+        self._noise: dict[int, list[float]] = {}      # node -> [amplitude, SYNCs left]
 
     # ------------------------------------------------------------------ arming
-    def drive_fault(self, node: int, code: int = 0x2310, register: int = 0x03) -> None:
+    def drive_fault(self, node: int, code: int = EMCY_OVER_CURRENT,
+                    register: int = ERR_REG_GENERIC | ERR_REG_CURRENT) -> None:
         """Fault drive ``node`` (default: 0x2310 continuous over-current; register: generic + current)."""
         self._faults[node] = (code, register)
 

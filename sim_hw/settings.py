@@ -27,5 +27,6 @@ class PlantConfig:
     encoder_counts: int = setting(0, unit="counts/rev", doc="encoder resolution at the arm; 0 = no quantisation",
                                   ge=0)
     encoder_noise: float = setting(0.0, unit="rad", doc="std of independent white encoder noise per drive", ge=0)
-    substeps: int = setting(1, unit="", doc="RK4 sub-steps per control period", ge=1)
+    substeps: int = setting(1, unit="", doc="RK4 sub-steps per control period (each costs a model evaluation "
+                            "inside the cycle)", ge=1, le=1000)
     seed: int = setting(2, unit="", doc="random seed of the independent encoder noise", ge=0)

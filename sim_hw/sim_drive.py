@@ -11,50 +11,41 @@ backend never faults by itself.
 """
 from __future__ import annotations
 
-import math
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import numpy as np
 
-from drivers.base import DriveSet, Feedback
+from drivers.base import DriveSet, DriveWiring, Feedback
 from drivers.canopen402.state402 import STATUSWORD, S402
+from rtctrl.errors import DriveError
 
-_MARGIN_STEPS = 1000   # disturbance samples prepared beyond the run (activation, overruns)
-
-
-def default_plant(cfg: Any) -> Any:
-    """The plant of a configuration: model + ``plant`` mismatch, disturbance if enabled, at rest at the
-    trajectory's start. Disturbance samples are prepared for the whole run (RT-safe sampling)."""
-    from rtctrl.loop.settings import run_length
-    from rtctrl.model import Robot
-    from rtctrl.model.disturbance import DisturbanceGenerator
-    from rtctrl.model.trajectory import Reference
-    from sim_hw.plant import Plant
-
-    ref = Reference(cfg.trajectory)
-    Ts = float(cfg.loop.period)
-    duration = run_length(cfg)
-    gen = DisturbanceGenerator(cfg.disturbance, Ts) if cfg.disturbance.enabled else None
-    if gen is not None:
-        gen.prepare(int(math.ceil(duration / Ts)) + _MARGIN_STEPS)
-    plant = Plant(Robot(cfg.robot), cfg.plant, Ts, gen)
-    plant.reset(ref.p0)
-    return plant
+if TYPE_CHECKING:
+    from drivers.settings import DrivesConfig
 
 
 class SimDriveSet(DriveSet):
-    """Four simulated drives on one plant (``plant_factory()`` builds it at configure())."""
+    """``n`` simulated drives on one plant (``plant_factory()`` builds it at configure()).
 
-    def __init__(self, plant_factory: Callable[[], Any], torque_limit: float, n: int = 4) -> None:
+    ``owned`` objects are ``close()``d at shutdown. RT-safe: ``read``, ``write``,
+    ``quick_stop`` (see :class:`drivers.base.DriveSet`).
+    """
+
+    def __init__(self, plant_factory: Callable[[], Any], torque_limit: float, n: int = 4,
+                 owned: Iterable[Any] = ()) -> None:
         super().__init__(n, torque_limit)
         self._factory = plant_factory
+        self._owned = tuple(owned)
         self.plant: Any = None
         self._zero = np.zeros(n)
         self._stepped = True     # the first read samples the plant as built
 
     @classmethod
-    def from_config(cls, cfg: Any, plant_factory: Callable[[], Any] | None = None) -> "SimDriveSet":
-        return cls(plant_factory or (lambda: default_plant(cfg)), cfg.robot.u_max)
+    def open(cls, settings: DrivesConfig, wiring: DriveWiring) -> SimDriveSet:
+        """One simulated drive per ``settings.node_ids`` entry on ``wiring.plant_factory()``'s plant
+        (required: :class:`DriveError` without it); ``wiring.bus`` / ``peer`` do not apply."""
+        if wiring.plant_factory is None:
+            raise DriveError("the sim drive backend needs a plant: DriveWiring.plant_factory is None")
+        return cls(wiring.plant_factory, wiring.torque_limit, n=len(settings.node_ids), owned=wiring.owned)
 
     def _status(self, state: S402) -> None:
         self.feedback.status[:] = STATUSWORD[state]
@@ -92,3 +83,5 @@ class SimDriveSet(DriveSet):
 
     def _shutdown(self) -> None:
         self.plant = None
+        for obj in self._owned:
+            obj.close()

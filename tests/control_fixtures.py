@@ -15,8 +15,9 @@ from threadpoolctl import threadpool_limits
 
 import rtctrl.config
 from drivers.base import Feedback
-from rtctrl.control.factory import Gains, centre_plant, classical_gains, make_controller  # noqa: F401
-from rtctrl.loop.record import new_records
+from rtctrl.control import factory
+from rtctrl.control.factory import Gains, make_controller
+from rtctrl.record import new_records
 from rtctrl.model import Robot
 from rtctrl.model.disturbance import DisturbanceGenerator
 from rtctrl.model.trajectory import Reference
@@ -27,12 +28,29 @@ from sim_hw.plant import Plant
 def real_design():
     """(cfg, the SDP designs of rtctrl.aniso.robot_design) for the default config; solved once
     per test process into a fresh cache directory."""
-    from rtctrl.aniso.robot_design import load_or_design
+    from rtctrl.assembly import load_design
 
     cfg = rtctrl.config.default()
     cfg = dataclasses.replace(cfg, design=dataclasses.replace(
         cfg.design, cache_dir=tempfile.mkdtemp(prefix="rtctrl-control-design-")))
-    return cfg, load_or_design(cfg)
+    return cfg, load_design(cfg)
+
+
+def centre_plant(cfg):
+    """The generalised plant of ``cfg`` at the centre at rest."""
+    return factory.centre_plant(Robot(cfg.robot), cfg.loop.period, cfg.disturbance)
+
+
+def classical_gains(cfg, with_attenuation: bool = False) -> Gains:
+    """The design-free a = 0 gains of ``cfg``'s centre plant."""
+    return factory.classical_gains(centre_plant(cfg), with_attenuation)
+
+
+def make(cfg, gains: Gains, *, robot=None, reference=None):
+    """``make_controller`` with the values of ``cfg`` (robot and reference may be injected)."""
+    return make_controller(cfg.controller, gains, robot=robot or Robot(cfg.robot),
+                           reference=reference or Reference(cfg.trajectory), period=cfg.loop.period,
+                           u_max=cfg.robot.u_max)
 
 
 def config(**controller):
@@ -58,7 +76,7 @@ def _simulate(cfg, gains: Gains, steps: int, *, disturbance: bool, plant_cfg, se
     dist = DisturbanceGenerator(cfg.disturbance, Ts, seed) if disturbance else None
     plant = Plant(robot, plant_cfg if plant_cfg is not None else cfg.plant, Ts, dist, seed)
     plant.reset(ref.p0)
-    ctl = make_controller(cfg, gains, robot=robot, reference=ref) if controller is None else controller
+    ctl = make(cfg, gains, robot=robot, reference=ref) if controller is None else controller
     fb = Feedback(4)
     fb.angle[:] = plant.encoder_angles()
     ctl.reset(fb.angle, 0.0)

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from rtctrl.loop.record import SAFETY, SOLVER_STATUS, new_records
+from rtctrl.record import SAFETY, SOLVER_STATUS, new_records
 from rtctrl.recording import Recorder
 from rtctrl.recording.settings import RecordingConfig
 
@@ -63,7 +63,7 @@ def record_file(path: Path, records: np.ndarray, *, events: tuple[tuple[float, s
                 status: tuple[dict[str, Any], ...] = (), settings: RecordingConfig | None = None,
                 run_stats: dict[str, Any] | None = None, close: bool = True) -> Recorder:
     """Write ``records`` (events / status interleaved by time) with a real Recorder; returns it."""
-    recorder = Recorder(path, config=CONFIG, design=DESIGN, run_info={"test": True}, settings=settings,
+    recorder = Recorder(path, config_doc=CONFIG, design=DESIGN, run_info={"test": True}, settings=settings,
                         time_offset=1.7e9, hist_bin=CONFIG["loop"]["hist_bin"], hist_max=CONFIG["loop"]["hist_max"])
     ev = sorted(events, key=lambda e: e[0])
     st = sorted(status, key=lambda s: s["t"])

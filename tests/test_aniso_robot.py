@@ -19,13 +19,22 @@ import rtctrl.config
 from aniso_helpers import hinf_sweep
 from rtctrl.aniso import (StateSpace, criterion, filter_error_system, kalman,
                           output_feedback_closed_loop, synthesize_state_feedback)
-from rtctrl.aniso.robot_design import KINDS, load_or_design, robot_plant
+from rtctrl.aniso.robot_design import KINDS, design_key, load_or_design, robot_plant
+from rtctrl.model import Robot
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def _cfg(tmp: Path, *more: str):
     return rtctrl.config.load(REPO / "config" / "default.yaml", [f"design.cache_dir={tmp}", *more])
+
+
+def _plant(cfg):
+    return robot_plant(Robot(cfg.robot), cfg.loop.period, cfg.design, cfg.disturbance)
+
+
+def _load(cfg, progress=None):
+    return load_or_design(cfg.design, _plant(cfg), progress)
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +45,7 @@ def cache_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def designs(cache_dir):
     lines: list[str] = []
-    d = load_or_design(_cfg(cache_dir), lines.append)
+    d = _load(_cfg(cache_dir), lines.append)
     assert not d.from_cache and any("stored" in ln for ln in lines)
     return d
 
@@ -120,7 +129,7 @@ def test_reference_law_unit_dc_gain(designs):
 def test_cache_reused_and_corruption_recomputed(designs, cache_dir):
     cfg = _cfg(cache_dir)
     lines: list[str] = []
-    again = load_or_design(cfg, lines.append)
+    again = _load(cfg, lines.append)
     assert again.from_cache and any("no solve" in ln for ln in lines)
     for kind in KINDS:
         np.testing.assert_array_equal(again.reference[kind].K_x, designs.reference[kind].K_x)
@@ -128,19 +137,22 @@ def test_cache_reused_and_corruption_recomputed(designs, cache_dir):
         assert again.filters[kind].record == designs.filters[kind].record
     # a changed setting is a different key: the entry does not match
     other = _cfg(cache_dir, "design.w_u=0.02")
-    assert robot_plant(other).D_zu[2, 0] == 0.02
-    from rtctrl.aniso.robot_design import design_key
-    assert design_key(other, robot_plant(other)) != designs.key
+    assert _plant(other).D_zu[2, 0] == 0.02
+    assert design_key(other.design, _plant(other)) != designs.key
+    # the sample period is the plant's: another period is another key
+    faster = _cfg(cache_dir, "loop.period=0.001")
+    assert _plant(faster).dt == 0.001 and design_key(faster.design, _plant(faster)) != designs.key
+    assert designs.settings["Ts"] == designs.plant.dt == cfg.loop.period
     # corrupt the stored JSON -> recomputed with a message, and stored again
     js = Path(designs.path).with_suffix(".json")
     meta = json.loads(js.read_text())
     meta["records"] = meta["records"][:3]
     js.write_text(json.dumps(meta))
     lines.clear()
-    fresh = load_or_design(cfg, lines.append)
+    fresh = _load(cfg, lines.append)
     assert not fresh.from_cache
     assert any("unusable" in ln and "recomputing" in ln for ln in lines)
-    assert load_or_design(cfg).from_cache
+    assert _load(cfg).from_cache
 
 
 def test_cli_design_solves_then_uses_the_cache(tmp_path):
@@ -154,8 +166,8 @@ def test_cli_design_solves_then_uses_the_cache(tmp_path):
         assert kind in first.stdout
     assert first.stdout.count("optimal") >= 9
     check = ("import sys, rtctrl.config as C\n"
-             "from rtctrl.aniso.robot_design import load_or_design\n"
-             f"d = load_or_design(C.load(None, ['design.cache_dir={tmp_path}']))\n"
+             "from rtctrl.assembly import load_design\n"
+             f"d = load_design(C.load(None, ['design.cache_dir={tmp_path}']))\n"
              "print(d.from_cache, 'cvxpy' in sys.modules)\n")
     second = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert second.returncode == 0, second.stderr

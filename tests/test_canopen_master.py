@@ -21,10 +21,10 @@ from drivers.canopen402 import CiA402DriveSet
 from drivers.canopen402 import objects as ob
 from drivers.canopen402.state402 import S402, STATUSWORD
 from rtctrl import config
+from rtctrl.assembly import build_plant
 from rtctrl.errors import BusConfigError, ConfigError, DriveFaultError, DriveStateError, DriveTimeoutError
 from sim_hw.emulated402 import Emulated402Drives
 from sim_hw.faults import FaultInjector
-from sim_hw.sim_drive import default_plant
 
 TS = 0.002
 
@@ -49,7 +49,7 @@ class Rig:
         self.clock = Clock()
         self.faults = FaultInjector(seed=1)
         self.listener = can.Bus(interface="virtual", channel=self.channel)
-        self.plant = default_plant(self.cfg)
+        self.plant = build_plant(self.cfg)
         self.emu = Emulated402Drives(self.plant, channel=self.channel, node_ids=self.dcfg.node_ids,
                                      rated_torque=self.dcfg.rated_torque, counts_per_rev=self.dcfg.counts_per_rev,
                                      heartbeat=self.dcfg.heartbeat_producer, faults=self.faults, clock=self.clock)

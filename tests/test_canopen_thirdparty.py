@@ -21,8 +21,8 @@ import numpy as np
 from drivers.canopen402 import objects as ob
 from drivers.canopen402.state402 import S402
 from rtctrl import config
+from rtctrl.assembly import build_plant
 from sim_hw.emulated402 import Emulated402Drives
-from sim_hw.sim_drive import default_plant
 
 RATED = 0.25            # N m, emulated drives' 0x6076
 CPR = 1_048_576         # counts/rev
@@ -31,7 +31,7 @@ CPR = 1_048_576         # counts/rev
 def _plant():
     cfg = config.default()
     cfg = dataclasses.replace(cfg, disturbance=dataclasses.replace(cfg.disturbance, enabled=False))
-    return default_plant(cfg)
+    return build_plant(cfg)
 
 
 def _wait(predicate, timeout=3.0, what="condition"):

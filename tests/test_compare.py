@@ -51,10 +51,10 @@ SHORT = ("trajectory.t_start=0.1", "trajectory.duration=1.2", "trajectory.t_end=
 
 @pytest.fixture(scope="module")
 def comparison():
-    from rtctrl.aniso.robot_design import load_or_design
+    from rtctrl.assembly import load_design
 
     cfg = with_mismatch(config.default())
-    design = load_or_design(cfg)
+    design = load_design(cfg)
     runs = run_comparison(cfg, KINDS, design=design, progress=False)
     return cfg, design, {r.kind: r for r in runs}
 

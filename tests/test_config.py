@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import random
 import subprocess
 import sys
 from pathlib import Path
@@ -141,7 +143,85 @@ def test_cli_help_on_every_subcommand():
         assert "--config" in proc.stdout and "--set" in proc.stdout
 
 
-def test_readme_configuration_reference_lists_every_key():
-    readme = (REPO / "README.md").read_text()
-    for path, default, unit, _doc in config.describe_fields():
-        assert f"`{path}`" in readme, f"{path} missing from the README's configuration reference"
+# Hostile or broken files: each gets one ConfigError line naming the file or key, never a
+# traceback or a hang (the reproducers of issue 11's config probes).
+def test_hostile_files_are_refused_with_one_line(tmp_path):
+    cases = {
+        "latin1.yaml": ("robot:\n  l1: 0.25 # caf\xe9\n".encode("latin-1"), "not UTF-8"),
+        "deep.yaml": (("[" * 5000 + "]" * 5000).encode(), "nested deeper"),
+        "laughs.yaml": (b"a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a]\n"
+                        b"c: [*b, *b, *b, *b, *b, *b, *b, *b]\n", "aliases"),
+        "dupkey.yaml": (b"robot:\n  l1: 0.25\n  l1: 0.3\n", "duplicate key 'l1'"),
+        "dupsection.yaml": (b"loop:\n  period: 0.002\nrobot: {}\nloop:\n  spin: 0.0001\n", "duplicate key 'loop'"),
+        "bigint.yaml": (b"loop:\n  max_consecutive_misses: " + b"9" * 5000 + b"\n", "invalid YAML"),
+        "huge.yaml": (b"# " + b"x" * (config.MAX_FILE_BYTES + 10) + b"\n", "bytes, more than"),
+    }
+    for name, (data, word) in cases.items():
+        path = tmp_path / name
+        path.write_bytes(data)
+        with pytest.raises(ConfigError, match=word):
+            config.load(path)
+    fifo = tmp_path / "fifo.yaml"
+    os.mkfifo(fifo)                                   # opening it would block forever
+    for special in (fifo, Path("/dev/zero"), tmp_path):
+        with pytest.raises(ConfigError, match="not a regular file"):
+            config.load(special)
+
+
+def test_numbers_are_read_as_a_user_means_them():
+    assert config.load(None, ["loop.period=1e-3"]).loop.period == 0.001
+    assert config.load(None, ["loop.hist_bin=2E-5"]).loop.hist_bin == 2e-5
+    for item, key, word in (("loop.duration=.inf", "loop.duration", "finite"),
+                            ("loop.duration=1e9", "loop.duration", "<="),
+                            ("loop.hist_bin=1e-15", "loop.hist_bin", "bins"),
+                            ("plant.substeps=1000000000", "plant.substeps", "<="),
+                            ("trajectory.t_end=1.0e+7", "trajectory.t_end", "<=")):
+        with pytest.raises(ConfigError) as info:
+            config.load(None, [item])
+        assert str(info.value).startswith(key) and word in str(info.value), info.value
+
+
+def test_a_command_line_value_is_validated_like_the_key_and_named_as_the_option():
+    cfg = config.with_value(config.default(), "loop.duration", 3.0, "--duration")
+    assert cfg.loop.duration == 3.0 and cfg.robot == config.default().robot
+    for bad, word in ((float("inf"), "finite"), (-1.0, "> 0"), (1e9, "<=")):
+        with pytest.raises(ConfigError, match=f"^--duration: .*{word}"):
+            config.with_value(config.default(), "loop.duration", bad, "--duration")
+
+
+def _mutations(rng: random.Random, text: str):
+    """Random damage to a valid configuration: deleted, duplicated or swapped characters and lines."""
+    lines = text.splitlines(keepends=True)
+    junk = ["*", "&", "[", "{", ":", "- ", "\t", "'", '"', "!!python/object:os.system", "1e999", "-", "~", "\x00"]
+    for _ in range(rng.randint(1, 4)):
+        op = rng.randrange(4)
+        i = rng.randrange(len(lines))
+        if op == 0:
+            del lines[i]
+        elif op == 1:
+            lines.insert(i, lines[rng.randrange(len(lines))])
+        elif op == 2:
+            line = lines[i]
+            j = rng.randrange(len(line) + 1)
+            lines[i] = line[:j] + rng.choice(junk) + line[j:]
+        else:
+            j = rng.randrange(len(lines))
+            lines[i], lines[j] = lines[j], lines[i]
+    return "".join(lines)
+
+
+def test_fuzzed_configs_load_or_fail_with_one_config_error(tmp_path):
+    """A seeded fuzz of the loader (bounded: 300 documents): every outcome is a Config or a ConfigError."""
+    rng = random.Random(11)
+    text = DEFAULT_YAML.read_text()
+    path = tmp_path / "fuzz.yaml"
+    outcomes = {"loaded": 0, "refused": 0}
+    for _ in range(300):
+        path.write_text(_mutations(rng, text), encoding="utf-8", errors="surrogateescape")
+        try:
+            config.load(path)
+            outcomes["loaded"] += 1
+        except ConfigError as exc:
+            assert "\n" not in str(exc)
+            outcomes["refused"] += 1
+    assert outcomes["loaded"] and outcomes["refused"]            # the fuzz reached both outcomes

@@ -12,11 +12,12 @@ from control_fixtures import centre_plant, classical_gains, config, real_design,
 from rtctrl.aniso.classical import kalman
 from rtctrl.control.computed_torque import ComputedTorqueController
 from rtctrl.control.controllers import C_POS
-from rtctrl.control.factory import build_controller, gains_from_design
+from rtctrl.assembly import build_controller
+from rtctrl.control.factory import gains_from_design
 from rtctrl.control.mpc import MpcProblem
 from rtctrl.control.settings import KINDS
 from rtctrl.errors import ConfigError, ControlError
-from rtctrl.loop.record import SolverStatus
+from rtctrl.record import SolverStatus
 from rtctrl.model import Robot
 from rtctrl.model.trajectory import Reference
 
@@ -133,7 +134,7 @@ def _design(cfg, missing=()):
 def test_gains_from_design_picks_the_configured_entries():
     cfg = config(kind="mpc_ha_attenuation")
     d = _design(cfg)
-    g = gains_from_design(cfg, d)
+    g = gains_from_design(cfg.controller, d)
     ref = classical_gains(cfg)
     np.testing.assert_allclose(g.G, ref.G, rtol=1e-9, atol=1e-12)   # completed from H
     np.testing.assert_array_equal(g.K_x, ref.K_x)
@@ -141,7 +142,7 @@ def test_gains_from_design_picks_the_configured_entries():
     ctl = build_controller(cfg, d)
     assert ctl.kind == "mpc_ha_attenuation"
     with pytest.raises(ControlError, match="hinf"):
-        gains_from_design(config(kind="hinf"), _design(cfg, missing=("hinf",)))
+        gains_from_design(config(kind="hinf").controller, _design(cfg, missing=("hinf",)))
 
 
 def test_build_controller_for_every_kind():
@@ -176,7 +177,7 @@ def test_default_controller_from_the_real_design_tracks_and_its_filters_stay_sta
     cfg, design = real_design()
     ctl = build_controller(cfg, design)
     assert ctl.kind == "mpc_ha_reference"
-    recs, xs, _ = simulate(cfg, gains_from_design(cfg, design), 1250)
+    recs, xs, _ = simulate(cfg, gains_from_design(cfg.controller, design), 1250)
     assert np.sqrt(np.mean(np.sum((xs[:, :2] - recs["r"]) ** 2, axis=1))) < 5e-4
     # every designed estimator keeps ρ(A(x) − H C) < 1 along the whole S
     robot, ref = Robot(cfg.robot), Reference(cfg.trajectory)

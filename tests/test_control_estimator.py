@@ -11,7 +11,7 @@ from rtctrl.aniso.classical import kalman
 from rtctrl.control.controllers import C_POS
 from rtctrl.control.estimator import Estimator
 from rtctrl.control.factory import filtered_state_gain, make_controller
-from rtctrl.errors import ControlError, EstimatorDivergedError
+from rtctrl.errors import ControlError
 from rtctrl.model import Robot
 from rtctrl.model.trajectory import Reference
 
@@ -142,36 +142,7 @@ def test_forms_measured_on_the_nonlinear_plant_agree():
     assert rms["absolute"] < 2e-4                             # better than the raw measurement noise
 
 
-def test_divergence_is_flagged_after_the_configured_cycles_and_on_non_finite(plant):
+def test_an_unknown_form_is_refused(plant):
     kf = kalman(plant)
-    est = Estimator(kf.H, kf.G, C_POS, innovation_limit=0.005, limit_cycles=5)
-    est.reset(np.zeros(4))
-    for k in range(5):
-        assert not est.diverged
-        est.correct(np.array([0.02, 0.0]))
-        est.x_pred[:] = 0.0                                   # keep the innovation large
-    assert est.diverged
-    with pytest.raises(EstimatorDivergedError, match="limit 0.005 m for 5 cycles"):
-        est.raise_if_diverged()
-    est.reset(np.zeros(4))
-    assert not est.diverged
-    est.correct(np.array([np.nan, 0.0]))
-    assert est.diverged
     with pytest.raises(ControlError, match="form"):
         Estimator(kf.H, kf.G, C_POS, form="relative")
-
-
-def test_controller_raises_estimator_diverged_on_a_runaway_measurement():
-    cfg = config(kind="mpc", divergence_cycles=3)
-    robot, ref = Robot(cfg.robot), Reference(cfg.trajectory)
-    ctl = make_controller(cfg, classical_gains(cfg), robot=robot, reference=ref)
-    fb = Feedback(4)
-    fb.angle[:] = robot.ik(ref.p0)
-    ctl.reset(fb.angle, 0.0)
-    ctl.update(0, fb, None)
-    fb.angle[:] = robot.ik(ref.p0 + np.array([0.05, 0.0]))    # the tool "jumps" 5 cm
-    with pytest.raises(EstimatorDivergedError):
-        for k in range(1, 10):
-            ctl.update(k, fb, None)
-    assert ctl.estimator.diverged
-    np.testing.assert_array_equal(ctl.u, 0.0)

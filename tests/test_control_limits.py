@@ -12,7 +12,7 @@ from control_fixtures import classical_gains, config, simulate
 from rtctrl.control.controllers import C_POS
 from rtctrl.control.mpc import MpcProblem, box_qp
 from rtctrl.control.torque_limits import TorqueLimiter, saturate
-from rtctrl.loop.record import SolverStatus
+from rtctrl.record import SolverStatus
 from rtctrl.model import Robot
 
 N = 20

@@ -1,4 +1,6 @@
 """Disturbance generator: stationary variance, AR(1) correlation, envelope window, reproducibility."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -74,3 +76,20 @@ def test_mean_anisotropy_from_prediction_error():
     resid_var = np.var(w[1:] - coef * w[:-1], axis=0)
     estimate = -0.5 * np.sum(np.log(resid_var / w.var(axis=0)))
     assert estimate == pytest.approx(mean_anisotropy(0.9), abs=0.05)
+
+
+def test_memory_and_start_up_stay_bounded_however_long_the_run():
+    """A week's prepare() is instant, a long run keeps only the newest blocks, and the
+    samples are still the one sequence of the seed (the same as all(), in any order)."""
+    from rtctrl.model import disturbance as dmod
+
+    cfg = dataclasses.replace(DisturbanceConfig(), enabled=True, alpha=0.6)
+    gen = DisturbanceGenerator(cfg, 0.002, seed=9)
+    gen.prepare(7 * 86400 * 500)                              # a week at 500 Hz
+    assert len(gen._blocks) <= dmod._KEEP_BLOCKS
+    n = 40 * dmod._BLOCK
+    ref = DisturbanceGenerator(cfg, 0.002, seed=9).all(n)
+    for k in range(0, n, 97):
+        assert np.array_equal(gen.sample(k), ref[k])
+    assert len(gen._blocks) <= dmod._KEEP_BLOCKS
+    assert np.array_equal(gen.sample(3), ref[3])                # an old sample: regenerated from the seed

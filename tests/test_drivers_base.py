@@ -7,15 +7,16 @@ import dataclasses
 import numpy as np
 import pytest
 
-from drivers import backend_class, open_drives
+from drivers import backend_class
 from drivers.base import DriveState
 from drivers.canopen402.bus import check_config, cycle_budget, frame_bits
 from drivers.canopen402.state402 import (CW_DISABLE_VOLTAGE, CW_ENABLE_OPERATION, CW_FAULT_RESET, CW_QUICK_STOP,
                                          CW_SHUTDOWN, CW_SWITCH_ON, S402, STATUSWORD, command_towards,
                                          device_transition, state_of)
 from rtctrl import config
+from rtctrl.assembly import build_plant, open_drives
 from rtctrl.errors import BusConfigError, ConfigError, DriveError, DriveStateError
-from sim_hw.sim_drive import SimDriveSet, default_plant
+from sim_hw.sim_drive import SimDriveSet
 
 
 def _cfg():
@@ -28,7 +29,7 @@ def test_sim_backend_steps_the_plant_once_per_write():
     cfg = _cfg()
     drives = open_drives(cfg)
     assert isinstance(drives, SimDriveSet)
-    reference = default_plant(cfg)              # an independent plant fed the same torques
+    reference = build_plant(cfg)                # an independent plant fed the same torques
     drives.configure()
     drives.activate()
     rng = np.random.default_rng(0)
@@ -189,13 +190,13 @@ def test_cycle_budget_counts_the_documented_frames():
     # At 1 Mbit/s the 9 frames need ~0.98 ms: a 1 ms period cannot carry them.
     assert cycle_budget(0.001, 1_000_000, 4, 4, 8, 0.1).load > 0.95
     # The whole-config check: only for canopen402, naming both keys.
-    assert check_config(config.load(None, ["loop.period=0.001"])) is None
-    assert check_config(config.load(None, ["drives.backend=canopen402"])).bits == pytest.approx(b.bits)
+    assert check_config(config.default().drives, 0.001) is None
+    assert check_config(config.load(None, ["drives.backend=canopen402"]).drives, 0.002).bits == pytest.approx(b.bits)
     # Built without the loader (which refuses it at load time: tests/test_config.py).
     fast = dataclasses.replace(config.default(), loop=dataclasses.replace(config.default().loop, period=0.001),
                                drives=dataclasses.replace(config.default().drives, backend="canopen402"))
     with pytest.raises(BusConfigError) as exc:
-        check_config(fast)
+        check_config(fast.drives, fast.loop.period)
     assert "loop.period=0.001" in str(exc.value) and "drives.bitrate=1000000" in str(exc.value)
 
 

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers import open_drives
 from drivers.base import DriveState
 from rtctrl import config
+from rtctrl.assembly import build_plant, open_drives
 from rtctrl.control.computed_torque import ComputedTorqueController
 from rtctrl.model import Robot
 from rtctrl.model.trajectory import Reference
@@ -41,8 +41,7 @@ def _run(cfg):
     plants = []
 
     def factory():
-        from sim_hw.sim_drive import default_plant
-        plants.append(default_plant(cfg))
+        plants.append(build_plant(cfg))
         return plants[-1]
 
     drives = open_drives(cfg, factory)
@@ -109,8 +108,8 @@ def test_hil_thread_mode_exchanges_every_cycle():
 
 def test_shutdown_before_configure_releases_the_emulated_drives():
     drives = open_drives(_config(emulate="thread"))
-    emu = drives._owned[0]
-    assert emu._thread is not None and emu._thread.is_alive()
+    emu = drives.owned[0]
+    assert emu.serving
     drives.shutdown()
-    assert emu._thread is None and drives.state == DriveState.SHUTDOWN
+    assert not emu.serving and drives.state == DriveState.SHUTDOWN
     drives.shutdown()

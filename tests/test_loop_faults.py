@@ -20,14 +20,12 @@ import pytest
 from drivers.canopen402 import CiA402DriveSet
 from drivers.canopen402.state402 import CW_QUICK_STOP
 from rtctrl import config
-from rtctrl.control.factory import build_controller
+from rtctrl.assembly import Assembly
 from rtctrl.loop.clock import SimulatedClock
-from rtctrl.loop.record import SafetyCode
-from rtctrl.loop.runner import run
 from rtctrl.loop.sinks import ArraySink
+from rtctrl.record import SafetyCode
 from sim_hw.emulated402 import Emulated402Drives
 from sim_hw.faults import FaultInjector
-from sim_hw.sim_drive import default_plant
 
 N = 150            # cycles per run
 AT = 60            # the fault is armed in cycle AT (it acts from SYNC_AT, sent by that cycle's write)
@@ -62,7 +60,8 @@ def _rig(arm, loop=(), **drives):
     faults = FaultInjector(seed=4)
     listener = can.Bus(interface="virtual", channel=dcfg.channel)
     marker = can.Bus(interface="virtual", channel=dcfg.channel)
-    emu = Emulated402Drives(default_plant(cfg), channel=dcfg.channel, node_ids=dcfg.node_ids,
+    parts = Assembly(cfg, N * cfg.loop.period)
+    emu = Emulated402Drives(parts.plant(), channel=dcfg.channel, node_ids=dcfg.node_ids,
                             rated_torque=dcfg.rated_torque, counts_per_rev=dcfg.counts_per_rev,
                             heartbeat=dcfg.heartbeat_producer, max_torque=cfg.robot.u_max, faults=faults,
                             clock=clock.now)
@@ -71,8 +70,8 @@ def _rig(arm, loop=(), **drives):
                             clock=clock.now)
     sink = ArraySink(N)
     try:
-        res = run(cfg, clock=clock, drives=drives, controller=Arming(build_controller(cfg), arm(faults), marker),
-                  sinks=[sink], duration=N * cfg.loop.period)
+        res = parts.run(clock=clock, drives=drives, controller=Arming(parts.controller(), arm(faults), marker),
+                        sinks=[sink])
     finally:
         drives.shutdown()
         marker.shutdown()

@@ -7,14 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers import open_drives
 from drivers.base import DriveState
 from rtctrl import config
-from rtctrl.control.factory import build_controller
+from rtctrl.assembly import Assembly, build_controller, run_cycles, run_length, simulate
 from rtctrl.loop.clock import MonotonicClock, SimulatedClock
-from rtctrl.loop.record import SafetyCode
-from rtctrl.loop.runner import StopRequest, run, run_cycles, run_length, simulate
+from rtctrl.loop.runner import StopRequest
 from rtctrl.loop.sinks import ArraySink
+from rtctrl.record import SafetyCode
 from rtctrl.metrics import tracking_metrics
 
 SHORT = ["trajectory.t_start=0.04", "trajectory.duration=0.4", "trajectory.t_end=0.5",
@@ -28,11 +27,11 @@ def _cfg(*extra: str):
 def _run(cfg, controller=None, clock=None, stop=None, duration=None):
     clock = clock or SimulatedClock()
     controller = controller or build_controller(cfg)
-    sink = ArraySink(int(round((duration or cfg.trajectory.t_end) / cfg.loop.period)))
-    drives = open_drives(cfg)
+    parts = Assembly(cfg, duration)
+    sink = ArraySink(parts.n_cycles)
+    drives = parts.drives()
     try:
-        res = run(cfg, clock=clock, drives=drives, controller=controller, sinks=[sink], stop=stop,
-                  duration=duration)
+        res = parts.run(clock=clock, drives=drives, controller=controller, sinks=[sink], stop=stop)
         after = drives.state
     finally:
         drives.shutdown()
@@ -113,35 +112,37 @@ def test_a_non_finite_command_never_reaches_the_drives():
     assert np.isfinite(res.final["angle"]).all() and res.final["torque"] == [0.0] * 4
 
 
-def _diverge(k, u, rec):
-    rec["xhat"][0] += 0.2           # estimate 0.2 m off the measurement
-    return u
+def _offset(first: int, last: int = 10**9, dx: float = 0.2):
+    """A misbehaviour: the estimate ``dx`` m off the measurement in cycles first..last."""
+    def action(k, u, rec):
+        if k <= last:
+            rec["xhat"][0] += dx
+        return u
+    return action
 
 
-def test_estimator_divergence_stops_or_warns_per_config():
+def test_estimator_divergence_is_one_rule_of_distance_and_persistence():
     cfg = _cfg()
-    res, sink, _ = _run(cfg, Wrapped(build_controller(cfg), 30, _diverge))
-    assert res.safety == SafetyCode.ESTIMATOR_DIVERGED and res.safety_cycle == 30
-    assert sink.records["safety"][-1] == SafetyCode.ESTIMATOR_DIVERGED
-    cfg = _cfg("loop.on_estimator_divergence=warn")
-    res, sink, _ = _run(cfg, Wrapped(build_controller(cfg), 240, _diverge))
-    assert res.reason == "completed" and res.divergence_warnings == 10
-    warnings = [e for e in sink.events if e[1] == "estimator"]
-    assert len(warnings) == 1 and warnings[0][3]["cycle"] == 240      # one event, at the first warning
-
-
-def test_divergence_raised_by_the_controller_is_an_estimator_stop_not_an_exception():
-    from rtctrl.errors import EstimatorDivergedError
-
-    def raise_divergence(k, u, rec):
-        raise EstimatorDivergedError("innovation above limit for 25 cycles")
-
-    cfg = _cfg()
-    res, sink, _ = _run(cfg, Wrapped(build_controller(cfg), 33, raise_divergence))
-    assert res.reason == "safety" and res.safety == SafetyCode.ESTIMATOR_DIVERGED and res.safety_cycle == 33
-    assert "innovation above limit" in res.safety_text
+    n = cfg.loop.divergence_cycles
+    res, sink, _ = _run(cfg, Wrapped(build_controller(cfg), 30, _offset(30)))
+    assert res.safety == SafetyCode.ESTIMATOR_DIVERGED and res.safety_cycle == 30 + n - 1
+    assert f"for {n} cycles" in res.safety_text
     assert sink.records["safety"][-1] == SafetyCode.ESTIMATOR_DIVERGED and (sink.records["u"][-1] == 0).all()
-    assert "exception" not in [e[1] for e in sink.events]
+    # a shorter excursion is not a divergence
+    res, _, _ = _run(cfg, Wrapped(build_controller(cfg), 30, _offset(30, 30 + n - 2)))
+    assert res.reason == "completed" and res.divergence_warnings == 0
+    # a non-finite estimate trips at once
+    res, _, _ = _run(cfg, Wrapped(build_controller(cfg), 30, _offset(30, dx=np.nan)))
+    assert res.safety == SafetyCode.ESTIMATOR_DIVERGED and res.safety_cycle == 30
+    assert "not finite" in res.safety_text
+
+
+def test_estimator_divergence_warns_instead_when_configured():
+    cfg = _cfg("loop.on_divergence=warn", "loop.divergence_cycles=5")
+    res, sink, _ = _run(cfg, Wrapped(build_controller(cfg), 200, _offset(200)))
+    assert res.reason == "completed" and res.divergence_warnings == 250 - 204    # cycles 204..249
+    warnings = [e for e in sink.events if e[1] == "estimator"]
+    assert len(warnings) == 1 and warnings[0][3]["cycle"] == 204      # one event, at the first warning
 
 
 def test_a_stop_request_ends_the_run_with_zero_torque():
@@ -178,11 +179,12 @@ class Mailbox:
 
 
 def _command_run(cfg, box, controller=None, n=1000):
-    drives = open_drives(cfg)
+    parts = Assembly(cfg)
+    drives = parts.drives()
     sink = ArraySink(n)
     try:
-        res = run(cfg, clock=SimulatedClock(), drives=drives, controller=controller or build_controller(cfg),
-                  sinks=[sink], commands=box)
+        res = parts.run(clock=SimulatedClock(), drives=drives, controller=controller or parts.controller(),
+                        sinks=[sink], commands=box)
     finally:
         drives.shutdown()
     return res, sink

@@ -17,12 +17,11 @@ import numpy as np
 import pytest
 import threadpoolctl
 
-from drivers import open_drives
 from drivers.base import DriveState
 from rtctrl import config
+from rtctrl.assembly import Assembly
 from rtctrl.loop.clock import SimulatedClock
-from rtctrl.loop.record import SafetyCode
-from rtctrl.loop.runner import run
+from rtctrl.record import SafetyCode
 from rtctrl.loop.scheduler import Deadlines, RealtimeSession
 from rtctrl.loop.sinks import ArraySink
 
@@ -82,9 +81,10 @@ def _run(policy: str, cost: dict[int, float], n: int = 60, **loop):
     clock = SimulatedClock()
     ctrl = SlowController(clock, cost)
     sink = ArraySink(n)
-    drives = open_drives(cfg)
+    parts = Assembly(cfg, n * T)
+    drives = parts.drives()
     try:
-        res = run(cfg, clock=clock, drives=drives, controller=ctrl, sinks=[sink], duration=n * T)
+        res = parts.run(clock=clock, drives=drives, controller=ctrl, sinks=[sink])
     finally:
         drives.shutdown()
     return res, sink.records, ctrl

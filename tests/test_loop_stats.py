@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from rtctrl.loop.record import CYCLE_DTYPE, SAFETY, SOLVER_STATUS, SafetyCode, new_records
+from rtctrl.record import CYCLE_DTYPE, SAFETY, SOLVER_STATUS, SafetyCode, new_records
 from rtctrl.loop.stats import DeadlineStats, deadline_stats
 
 

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from rtctrl.loop.record import new_records
+from rtctrl.record import new_records
 from rtctrl.metrics import METRICS, PHASES, disturbance_window, format_table, metric_keys, tracking_metrics
 from rtctrl.model.settings import DisturbanceConfig
 

@@ -9,7 +9,7 @@ from rtctrl import cli, config
 from rtctrl.compare.runner import run_controller
 from rtctrl.control.computed_torque import ComputedTorqueController, computed_torque
 from rtctrl.control.torque_limits import saturate
-from rtctrl.loop.record import CYCLE_DTYPE
+from rtctrl.record import CYCLE_DTYPE
 from rtctrl.metrics import METRICS, PHASES, tracking_metrics
 from rtctrl.model import Robot, RobotParams
 from rtctrl.model.trajectory import Reference

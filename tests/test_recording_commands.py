@@ -104,7 +104,7 @@ def test_stats_tracking_uses_the_recorded_period_and_window(tmp_path, capsys, co
                                   "disturbance.window_end=2.5"]).to_dict()
     recs = synthetic_records(2600, seed=5)               # 5.2 s at 2 ms: every phase of (4, 5) s has samples
     path = tmp_path / "t.mcap"
-    recorder = Recorder(path, config=conf)
+    recorder = Recorder(path, config_doc=conf)
     for rec in recs:
         recorder.write_cycle(rec)
     recorder.close()

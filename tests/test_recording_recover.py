@@ -138,7 +138,7 @@ def test_recover_intact_file_keeps_everything(intact, tmp_path):
 CHILD = r"""
 import sys, time
 import numpy as np
-from rtctrl.loop.record import new_records
+from rtctrl.record import new_records
 from rtctrl.recording import Recorder
 from rtctrl.recording.settings import RecordingConfig
 
@@ -146,7 +146,7 @@ path, progress = sys.argv[1], sys.argv[2]
 T = 0.002
 done = np.memmap(progress, dtype=np.int64, mode="r+", shape=(1,))
 rec = new_records(1)[0]
-r = Recorder(path, config={"loop": {"period": T}}, settings=RecordingConfig(chunk_time=0.5), run_info={"child": 1})
+r = Recorder(path, config_doc={"loop": {"period": T}}, settings=RecordingConfig(chunk_time=0.5), run_info={"child": 1})
 t0 = time.monotonic()
 k = 0
 while True:

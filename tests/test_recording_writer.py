@@ -16,10 +16,11 @@ import pytest
 from mcap.reader import make_reader
 from recording_fixtures import CONFIG, DESIGN, record_file, synthetic_records
 
-from rtctrl.config import Config, _build
+from rtctrl import config
+from rtctrl.config import _build
 from rtctrl.errors import ConfigError, RecordingError
-from rtctrl.loop.record import CYCLE_DTYPE
 from rtctrl.loop.stats import deadline_stats
+from rtctrl.record import CYCLE_DTYPE
 from rtctrl.recording import (CYCLE_SCHEMA, CYCLE_TOPIC, EVENTS_TOPIC, STATUS_TOPIC, Recorder, cycle_to_json,
                               encode_cycle, recording_path, records_from_json, recover)
 from rtctrl.recording.schemas import CYCLE_FIELD_DOCS
@@ -248,7 +249,7 @@ def test_chunks_closed_by_wall_clock_and_poll(tmp_path):
     path = tmp_path / "w.mcap"
     # loop time barely advances (1 us per record): only the writer's wall clock can close chunks
     recs = synthetic_records(40, period=1e-6, seed=9, skips=False)
-    r = Recorder(path, config=CONFIG, settings=RecordingConfig(chunk_time=0.5), wall_clock=wall)
+    r = Recorder(path, config_doc=CONFIG, settings=RecordingConfig(chunk_time=0.5), wall_clock=wall)
     for rec in recs[:12]:  # record i written at wall time i/8 s
         r.write_cycle(rec)
         wall.t += 0.125
@@ -273,8 +274,8 @@ def test_writer_errors(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     with pytest.raises(RecordingError, match="cannot create recording"):
-        Recorder(blocker / "r.mcap", config={})
-    r = Recorder(tmp_path / "e.mcap", config={})
+        Recorder(blocker / "r.mcap", config_doc={})
+    r = Recorder(tmp_path / "e.mcap", config_doc={})
     with pytest.raises(RecordingError, match="numeric 't'"):
         r.write_status({"state": "running"})
     with pytest.raises(RecordingError, match="event data"):
@@ -284,14 +285,16 @@ def test_writer_errors(tmp_path):
     r.close()
     r.close()  # idempotent
     with pytest.raises(RecordingError, match="'gains'"):
-        Recorder(tmp_path / "m.mcap", config={}, design={"gains": object()})
+        Recorder(tmp_path / "m.mcap", config_doc={}, design={"gains": object()})
     with pytest.raises(RecordingError, match="closed"):
         r.write_cycle(synthetic_records(1)[0])
 
 
-def test_for_config_takes_settings_and_histogram(tmp_path):
-    cfg = Config()
-    r = Recorder.for_config(tmp_path / "f.mcap", cfg, run_info={"cmd": "test"})
+def test_recorder_takes_its_section_the_histogram_and_the_config_doc(tmp_path):
+    """What the sidecar passes: the recording section, loop.hist_bin / hist_max and the resolved config."""
+    cfg = config.load(None, ["loop.hist_bin=0.00002", "loop.hist_max=0.004", "recording.chunk_time=0.25"])
+    r = Recorder(tmp_path / "f.mcap", config_doc=cfg.to_dict(), run_info={"cmd": "test"}, settings=cfg.recording,
+                 hist_bin=cfg.loop.hist_bin, hist_max=cfg.loop.hist_max)
     r.write_cycle(synthetic_records(1)[0])
     r.close()
     _, _, _, _, meta = _read_all(tmp_path / "f.mcap")
@@ -307,7 +310,7 @@ def test_recording_path(tmp_path):
     now = 1.8e9
     first = recording_path(settings, now=now)
     assert first.parent == tmp_path / "recs" and first.name.startswith("run-") and first.suffix == ".mcap"
-    Recorder(first, config={}).close()  # creates the folder
+    Recorder(first, config_doc={}).close()  # creates the folder
     second = recording_path(settings, now=now)
     assert second != first and second.name == first.name[:-5] + "-1.mcap"
 

@@ -8,7 +8,8 @@ from collections import deque
 import numpy as np
 import pytest
 
-from rtctrl.loop.record import CYCLE_DTYPE, new_records
+from rtctrl.errors import TelemetryError
+from rtctrl.record import CYCLE_DTYPE, new_records
 from rtctrl.telemetry.commands import Command
 from rtctrl.telemetry.ring import Channel, RingError, SpscRing
 from rtctrl.telemetry.sidecar import RingSink
@@ -69,6 +70,7 @@ def test_capacity_and_attach_errors():
         Channel.create(records=1)
     with pytest.raises(RingError, match="does not exist"):
         Channel.attach("rtctrl-no-such-segment", (8, 4, 4, 4))
+    assert issubclass(RingError, TelemetryError)
 
 
 def test_events_are_truncated_and_flagged(channel):
@@ -87,8 +89,8 @@ def test_events_are_truncated_and_flagged(channel):
 
 def test_mailbox_round_trip(channel):
     """Commands the sidecar side pushes come out of Sidecar.poll_command's decoding; replies go back."""
+    from rtctrl.command_rules import VERBS
     from rtctrl.telemetry.sidecar import Sidecar
-    from rtctrl.telemetry.settings import VERBS
 
     side = Sidecar.__new__(Sidecar)     # only the channel part; no process
     side._chan = channel

@@ -6,10 +6,10 @@ import json
 import pytest
 
 from rtctrl import config
-from rtctrl.errors import ConfigError
-from rtctrl.telemetry.commands import MAX_PAYLOAD, CommandError, refusal, validate
-from rtctrl.telemetry.session import Keys, TelemetryError, client_config, daemon_config, robot_name
-from rtctrl.telemetry.settings import VERBS
+from rtctrl.command_rules import VERBS, refusal
+from rtctrl.errors import CommandError, ConfigError, RtctrlError, TelemetryError
+from rtctrl.telemetry.commands import MAX_PAYLOAD, validate
+from rtctrl.telemetry.session import Keys, client_config, daemon_config, robot_name
 
 
 @pytest.mark.parametrize("override, key", [
@@ -73,20 +73,23 @@ def test_keys_and_names():
     assert (k.telemetry, k.alive, k.cmd("stop")) == ("rtctrl/alpha/telemetry", "rtctrl/alpha/alive",
                                                       "rtctrl/alpha/cmd/stop")
     assert robot_name("rtctrl/beta/status") == "beta"
-    with pytest.raises(TelemetryError):
+    with pytest.raises(TelemetryError) as err:
         robot_name("other/beta/status")
+    assert isinstance(err.value, RtctrlError)
 
 
 def test_validate_accepts_and_rejects():
     assert validate("rtctrl/pkm/cmd/stop", b"", "pkm", VERBS) == "stop"
     assert validate("rtctrl/pkm/cmd/stop", b' {"client": "ui", "reason": "done"} ', "pkm", VERBS) == "stop"
     for key, payload in [("rtctrl/other/cmd/stop", b""), ("rtctrl/pkm/cmd/stop", b"x" * (MAX_PAYLOAD + 1))]:
-        with pytest.raises(CommandError):
+        with pytest.raises(CommandError) as err:
             validate(key, payload, "pkm", VERBS)
+        assert isinstance(err.value, RtctrlError) and isinstance(err.value, ValueError)
 
 
 def test_state_rules():
-    """The table of rtctrl.telemetry.commands: each verb in each state (expected values from the docs)."""
+    """rtctrl.command_rules.refusal: each verb in each state (expected values from the table in the docs of
+    rtctrl.telemetry.commands)."""
     expected_ok = {("enable", "INACTIVE"), ("disable", "ACTIVE"), ("start_trajectory", "ACTIVE"),
                    ("fault_reset", "FAULT")} | {("stop", s) for s in ("UNCONFIGURED", "INACTIVE", "ACTIVE",
                                                                          "FAULT", "SHUTDOWN")}

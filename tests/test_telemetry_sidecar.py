@@ -2,7 +2,7 @@
 
 A test producer process plays the loop: it owns a :class:`Sidecar`, pushes
 synthetic CYCLE_DTYPE records at 500 Hz, polls the command mailbox every
-cycle and applies :func:`rtctrl.telemetry.commands.refusal` to a drive-state
+cycle and applies :func:`rtctrl.command_rules.refusal` to a drive-state
 variable it writes into the records. The test process (and subprocesses:
 ``rtctrl monitor``, the example subscriber) subscribe over zenoh from outside.
 Every wait below is bounded but nothing asserts on time.
@@ -38,16 +38,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def sidecar_of(cfg, record_path: Path | None, run_info: dict):
+    """The Sidecar the daemon builds from a whole config: its two sections plus the explicit values."""
+    from rtctrl.telemetry.sidecar import Sidecar
+
+    return Sidecar(cfg.telemetry, cfg.recording, record_path=record_path, config_doc=cfg.to_dict(),
+                   run_info=run_info, hist_bin=cfg.loop.hist_bin, hist_max=cfg.loop.hist_max,
+                   loop_cpu=cfg.loop.realtime.cpu)
+
+
 # ---------------------------------------------------------------------------- the test producer ("loop")
 def fake_loop(overrides: list[str], record: str | None, go, halt, out, pushed) -> None:
     """A 500 Hz synthetic loop feeding a real Sidecar (runs in its own spawned process)."""
     from rtctrl import config
-    from rtctrl.loop.record import new_records
-    from rtctrl.telemetry.commands import refusal
-    from rtctrl.telemetry.sidecar import Sidecar
+    from rtctrl.command_rules import refusal
+    from rtctrl.record import new_records
 
     cfg = config.load(None, overrides)
-    side = Sidecar(cfg, record_path=Path(record) if record else None, run_info={"test": "fake_loop"})
+    side = sidecar_of(cfg, Path(record) if record else None, {"test": "fake_loop"})
     side.start()
     out.put(("ready", side.pid))
     go.wait(60)
@@ -439,13 +447,12 @@ def test_sidecar_death_is_counted_and_the_loop_goes_on(daemons, zopen):
 def test_port_in_use_is_a_clear_error(daemons):
     """A second daemon on a taken port: Sidecar.start raises TelemetryError saying why, nothing leaks."""
     from rtctrl import config
-    from rtctrl.telemetry.session import TelemetryError
-    from rtctrl.telemetry.sidecar import Sidecar
+    from rtctrl.errors import TelemetryError
 
     d = FakeDaemon(free_port()).start()
     daemons.append(d)
     cfg = config.load(None, [f"telemetry.listen=[{d.endpoint}]"])
-    side = Sidecar(cfg, record_path=None, run_info={})
+    side = sidecar_of(cfg, None, {})
     with pytest.raises(TelemetryError, match="the sidecar failed to start: .*cannot open the zenoh session"):
         side.start()
     assert not side.alive and side.stop()["sidecar"] == "failed"
@@ -502,12 +509,11 @@ def test_sigterm_to_the_sidecar_waits_for_the_loop_to_close_the_ring(tmp_path):
     has pushed its last cycles and its stop event: the sidecar keeps consuming until the loop closes the
     ring, so the recording still holds everything."""
     from rtctrl import config
-    from rtctrl.loop.record import new_records
+    from rtctrl.record import new_records
     from rtctrl.recording import read_recording
-    from rtctrl.telemetry.sidecar import Sidecar
 
     cfg = config.load(None, ["telemetry.enabled=false"])
-    side = Sidecar(cfg, record_path=tmp_path / "r.mcap", run_info={})
+    side = sidecar_of(cfg, tmp_path / "r.mcap", {"test": "sigterm"})
     side.start()
     rec = new_records(1)[0]
     try:
@@ -529,6 +535,12 @@ def test_sigterm_to_the_sidecar_waits_for_the_loop_to_close_the_ring(tmp_path):
     got = read_recording(tmp_path / "r.mcap")
     assert np.array_equal(got.cycles["cycle"], np.arange(50))
     assert [e["text"] for e in got.events if e.get("kind") == "stop"] == ["signal SIGTERM"]
+    # the metadata the sidecar's sections and values make
+    meta = got.metadata
+    assert meta["rtctrl.config"] == json.loads(json.dumps(cfg.to_dict())) and meta["rtctrl.run"] == {"test": "sigterm"}
+    assert (meta["rtctrl.recording"]["hist_bin"], meta["rtctrl.recording"]["hist_max"]) == (cfg.loop.hist_bin,
+                                                                                            cfg.loop.hist_max)
+    assert meta["rtctrl.recording"]["chunk_time"] == cfg.recording.chunk_time and "rtctrl.design" not in meta
 
 
 def test_untaken_commands_expire_unexecuted_and_a_full_mailbox_is_busy(zopen):

@@ -11,15 +11,19 @@ first (Davis, Burns, Bril, Lukkien 2007), so the worst case is::
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 from rtctrl.errors import BusConfigError
 
+if TYPE_CHECKING:
+    from drivers.settings import DrivesConfig
+
 
 def frame_bits(n_bytes: int, worst_case_stuffing: bool = True) -> int:
-    """Bits on the wire of one classic 11-bit-identifier frame with ``n_bytes`` data bytes."""
+    """Bits on the wire of one classic 11-bit-identifier frame with ``n_bytes`` data bytes
+    (:class:`BusConfigError` beyond 0..8)."""
     if not 0 <= n_bytes <= 8:
-        raise ValueError(f"classic CAN carries 0..8 data bytes, got {n_bytes}")
+        raise BusConfigError(f"classic CAN carries 0..8 data bytes, got {n_bytes}")
     exposed = 34 + 8 * n_bytes
     return exposed + 13 + ((exposed - 1) // 4 if worst_case_stuffing else 0)
 
@@ -64,16 +68,16 @@ def check_budget(budget: BusBudget, bus_load_max: float) -> None:
             f"drives.bus_load_max={bus_load_max:g}; lengthen loop.period or raise drives.bitrate")
 
 
-def check_config(cfg: Any) -> BusBudget | None:
-    """The whole-config bus check (for rtctrl.config): the canopen402 backend's cyclic frames must fit
-    ``drives.bus_load_max`` of ``drives.bitrate`` at ``loop.period``; raises :class:`BusConfigError`.
-    Returns the budget (None for other backends)."""
-    d = cfg.drives
+def check_config(settings: DrivesConfig, period: float) -> BusBudget | None:
+    """The bus check of a configuration (for rtctrl.config): the canopen402 backend's cyclic frames must
+    fit ``drives.bus_load_max`` of ``drives.bitrate`` at the control ``period`` s; raises
+    :class:`BusConfigError`. Returns the budget (None for other backends)."""
+    d = settings
     if d.backend != "canopen402":
         return None
     from drivers.canopen402 import objects as ob
 
-    budget = cycle_budget(cfg.loop.period, d.bitrate, len(d.node_ids), ob.pdo_struct(ob.RPDO1_MAPPING).size,
+    budget = cycle_budget(period, d.bitrate, len(d.node_ids), ob.pdo_struct(ob.RPDO1_MAPPING).size,
                           ob.pdo_struct(ob.TPDO1_MAPPING).size, d.heartbeat_producer)
     check_budget(budget, d.bus_load_max)
     return budget

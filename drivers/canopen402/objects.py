@@ -7,7 +7,7 @@ masters (:func:`export_eds` writes it as an EDS file for ``canopen.BaseNode402``
 The cyclic mapping the master configures (bytes little endian, CiA 301)::
 
     frame   COB-ID        bytes  content
-    SYNC    0x080         0      (no data)
+    SYNC    0x080         0      (no data)          COB-IDs and NMT codes: :mod:`drivers.canopen402.protocol`
     RPDO1   0x200+node    4      0-1 controlword 0x6040 u16 | 2-3 target torque 0x6071 i16 (1/1000 of 0x6076)
     TPDO1   0x180+node    8      0-1 statusword 0x6041 u16 | 2-5 position actual 0x6064 i32 (counts)
                                  | 6-7 torque actual 0x6077 i16 (1/1000 of 0x6076)
@@ -29,6 +29,10 @@ from pathlib import Path
 import canopen
 from canopen import objectdictionary as odm
 from canopen.objectdictionary import ODRecord, ODVariable
+
+from drivers.canopen402 import protocol as pr
+from drivers.canopen402 import state402
+from rtctrl.errors import DriveError
 
 # --------------------------------------------------------------------------- indices
 DEVICE_TYPE = 0x1000
@@ -55,8 +59,13 @@ TORQUE_ACTUAL = 0x6077
 ENCODER_RESOLUTION = 0x608F
 SUPPORTED_MODES = 0x6502
 
+COMMUNICATION_AREA = range(0x1000, 0x2000)   # CiA 301 communication profile objects (reset by NMT)
+PDO_MAP_OFFSET = RPDO_MAP - RPDO_COMM        # mapping record index = communication record index + this
+
+MODE_NONE = 0                   # no mode of operation selected (power-on)
 MODE_CST = 10                   # cyclic synchronous torque
-PDO_DISABLED = 0x80000000       # COB-ID bit 31: PDO not valid
+DEVICE_PROFILE_402 = 402        # device type 0x1000 bits 0-15: CiA 402 drive
+DEVICE_TYPE_SERVO = (2 << 16) | DEVICE_PROFILE_402   # bits 16-23 = 2: servo drive
 N_PDO = 2                       # RPDO1..2 and TPDO1..2 exist
 
 #: The documented cyclic mapping: (index, subindex, bits) per entry, in frame order.
@@ -77,12 +86,17 @@ TPDO_MAPPABLE = (STATUSWORD, POSITION_ACTUAL, VELOCITY_ACTUAL, TORQUE_ACTUAL, MO
 
 
 def pdo_struct(mapping: tuple[tuple[int, int, int], ...]) -> struct.Struct:
-    """The struct that packs a PDO with this mapping (byte-aligned entries only)."""
+    """The struct that packs a PDO with this mapping (byte-aligned entries only).
+
+    Raises :class:`DriveError` for an object that is not PDO-mappable or mapped with a wrong length.
+    """
     codes = []
     for index, _sub, bits in mapping:
-        code = PDO_CODES[index]
+        code = PDO_CODES.get(index)
+        if code is None:
+            raise DriveError(f"object 0x{index:04X} is not PDO-mappable")
         if _BITS[code] != bits:
-            raise ValueError(f"object 0x{index:04X} is {_BITS[code]} bits, mapped as {bits}")
+            raise DriveError(f"object 0x{index:04X} is {_BITS[code]} bits, mapped as {bits}")
         codes.append(code)
     return struct.Struct("<" + "".join(codes))
 
@@ -90,6 +104,11 @@ def pdo_struct(mapping: tuple[tuple[int, int, int], ...]) -> struct.Struct:
 def map_entry(index: int, subindex: int, bits: int) -> int:
     """The u32 value of a PDO mapping entry (0x16xx / 0x1Axx sub 1..8)."""
     return (index << 16) | (subindex << 8) | bits
+
+
+def split_map_entry(value: int) -> tuple[int, int, int]:
+    """``(index, subindex, bits)`` of a PDO mapping entry value (the inverse of :func:`map_entry`)."""
+    return value >> 16, (value >> 8) & 0xFF, value & 0xFF
 
 
 def _var(name: str, index: int, sub: int, dtype: int, access: str, default: int | None = None,
@@ -113,11 +132,11 @@ def _record(name: str, index: int, members: list[ODVariable]) -> ODRecord:
 def _pdo_objects(od: canopen.ObjectDictionary, comm: int, mapping: int, cob_base: int, node_id: int,
                  defaults: tuple, enabled: bool, kind: str) -> None:
     """One PDO's communication record and mapping array."""
-    cob = (cob_base + node_id) | (0 if enabled else PDO_DISABLED)
+    cob = (cob_base + node_id) | (0 if enabled else pr.PDO_DISABLED)
     od.add_object(_record(f"{kind} communication parameter {(comm & 0xFF) + 1}", comm, [
         _var("Highest sub-index supported", comm, 0, odm.UNSIGNED8, "const", 2),
         _var("COB-ID", comm, 1, odm.UNSIGNED32, "rw", cob),
-        _var("Transmission type", comm, 2, odm.UNSIGNED8, "rw", 1),
+        _var("Transmission type", comm, 2, odm.UNSIGNED8, "rw", pr.TRANS_SYNC_EVERY),
     ]))
     arr = ODRecord(f"{kind} mapping parameter {(mapping & 0xFF) + 1}", mapping)
     arr.add_member(_var("Number of mapped objects", mapping, 0, odm.UNSIGNED8, "rw", len(defaults)))
@@ -142,17 +161,17 @@ def build_od(node_id: int, *, rated_torque: float = 0.25, counts_per_rev: int = 
     U8, U16, U32, I8, I16, I32 = (odm.UNSIGNED8, odm.UNSIGNED16, odm.UNSIGNED32, odm.INTEGER8,
                                   odm.INTEGER16, odm.INTEGER32)
     for v in (
-        _var("Device type", DEVICE_TYPE, 0, U32, "ro", 0x00020192),        # CiA 402, servo drive
+        _var("Device type", DEVICE_TYPE, 0, U32, "ro", DEVICE_TYPE_SERVO),
         _var("Error register", ERROR_REGISTER, 0, U8, "ro", 0),
-        _var("COB-ID SYNC message", COB_ID_SYNC, 0, U32, "rw", 0x80),
+        _var("COB-ID SYNC message", COB_ID_SYNC, 0, U32, "rw", pr.COB_SYNC),
         _var("Communication cycle period", CYCLE_PERIOD, 0, U32, "rw", 0, unit="us"),
         _var("Producer heartbeat time", HEARTBEAT_TIME, 0, U16, "rw", round(heartbeat * 1000), unit="ms"),
         _var("Error code", ERROR_CODE, 0, U16, "ro", 0),
         _var("Controlword", CONTROLWORD, 0, U16, "rw", 0, True),
         _var("Statusword", STATUSWORD, 0, U16, "ro", 0, True),
-        _var("Quick stop option code", QUICK_STOP_OPTION, 0, I16, "rw", 2),
-        _var("Modes of operation", MODE, 0, I8, "rw", 0, True),
-        _var("Modes of operation display", MODE_DISPLAY, 0, I8, "ro", 0, True),
+        _var("Quick stop option code", QUICK_STOP_OPTION, 0, I16, "rw", state402.QS_OPTION_RAMP_TO_DISABLED),
+        _var("Modes of operation", MODE, 0, I8, "rw", MODE_NONE, True),
+        _var("Modes of operation display", MODE_DISPLAY, 0, I8, "ro", MODE_NONE, True),
         _var("Position actual value", POSITION_ACTUAL, 0, I32, "ro", 0, True, "counts"),
         _var("Velocity actual value", VELOCITY_ACTUAL, 0, I32, "ro", 0, True, "counts/s"),
         _var("Target torque", TARGET_TORQUE, 0, I16, "rw", 0, True, "permille rated"),
@@ -167,10 +186,10 @@ def build_od(node_id: int, *, rated_torque: float = 0.25, counts_per_rev: int = 
         _var("Encoder increments", ENCODER_RESOLUTION, 1, U32, "rw", counts_per_rev),
         _var("Motor revolutions", ENCODER_RESOLUTION, 2, U32, "rw", 1),
     ]))
-    _pdo_objects(od, RPDO_COMM, RPDO_MAP, 0x200, node_id, RPDO1_DEFAULT, True, "RPDO")
-    _pdo_objects(od, RPDO_COMM + 1, RPDO_MAP + 1, 0x300, node_id, (), False, "RPDO")
-    _pdo_objects(od, TPDO_COMM, TPDO_MAP, 0x180, node_id, TPDO1_DEFAULT, True, "TPDO")
-    _pdo_objects(od, TPDO_COMM + 1, TPDO_MAP + 1, 0x280, node_id, (), False, "TPDO")
+    _pdo_objects(od, RPDO_COMM, RPDO_MAP, pr.COB_RPDO1, node_id, RPDO1_DEFAULT, True, "RPDO")
+    _pdo_objects(od, RPDO_COMM + 1, RPDO_MAP + 1, pr.COB_RPDO2, node_id, (), False, "RPDO")
+    _pdo_objects(od, TPDO_COMM, TPDO_MAP, pr.COB_TPDO1, node_id, TPDO1_DEFAULT, True, "TPDO")
+    _pdo_objects(od, TPDO_COMM + 1, TPDO_MAP + 1, pr.COB_TPDO2, node_id, (), False, "TPDO")
     return od
 
 
@@ -181,4 +200,5 @@ def export_eds(path: str | Path, node_id: int, **kwargs) -> Path:
     return path
 
 
-__all__ = [name for name in dir() if name.isupper()] + ["build_od", "export_eds", "pdo_struct", "map_entry"]
+__all__ = [name for name in dir() if name.isupper()] + ["build_od", "export_eds", "pdo_struct", "map_entry",
+                                                            "split_map_entry"]

@@ -1,7 +1,7 @@
 """The robot's H2 / H∞ / H_a designs at the configured operating point, with a cache.
 
-For the model frozen at ``design.operating_point`` and the sample period
-``loop.period`` (matrices from :func:`rtctrl.model.matrices.plant_matrices`,
+For the model frozen at ``design.operating_point`` and sampled at the loop's period
+(:func:`robot_plant`: matrices from :func:`rtctrl.model.matrices.plant_matrices`,
 disturbance scales from ``disturbance.sigma_a/sigma_y``), and for each kind in
 ``KINDS`` = ("h2", "hinf", "ha") (a = 0, ∞, ``design.a``):
 
@@ -25,7 +25,7 @@ Every attempt is recorded; if none passes, :class:`DesignError` lists them.
 
 **Cache.** Results are stored as ``design-<key>.npz`` + ``.json`` in
 ``design.cache_dir``; the key hashes the plant matrices (exact bytes), the
-sample period and the design settings. :func:`load_or_design` loads a matching
+sample period (``plant.dt``) and the design settings. :func:`load_or_design` loads a matching
 entry without importing cvxpy or solving anything; a missing, corrupted or
 mismatched entry is recomputed with a message.
 """
@@ -36,14 +36,19 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from rtctrl.errors import DesignError
 from rtctrl.aniso import cache
 from rtctrl.aniso.classical import KalmanFilter, kalman
+from rtctrl.aniso.settings import DesignConfig
 from rtctrl.aniso.statespace import GeneralizedPlant
+
+if TYPE_CHECKING:
+    from rtctrl.model import Robot
+    from rtctrl.model.settings import DisturbanceConfig
 
 KINDS = ("h2", "hinf", "ha")
 PROBLEMS = ("reference", "output_feedback", "filter")
@@ -136,7 +141,7 @@ class RobotDesigns:
     path: str | None = None
     from_cache: bool = False
     design_time: float = 0.0
-    settings: dict = field(default_factory=dict)
+    settings: dict[str, object] = field(default_factory=dict)
 
     def records(self) -> list[ProblemRecord]:
         """Every problem's record, in the order of KINDS x PROBLEMS."""
@@ -161,38 +166,47 @@ class RobotDesigns:
 
 
 # ------------------------------------------------------------------ model
-def robot_plant(cfg: Any) -> GeneralizedPlant:
-    """The generalised plant of the robot at ``design.operating_point`` and ``loop.period``."""
-    from rtctrl.model import Robot
+def robot_plant(robot: Robot, period: float, settings: DesignConfig,
+                disturbance: DisturbanceConfig) -> GeneralizedPlant:
+    """The generalised plant of ``robot`` at ``settings.operating_point``, sampled at ``period`` [s]
+    (``plant.dt``), with the disturbance scales ``disturbance.sigma_a`` / ``sigma_y``."""
     from rtctrl.model.matrices import plant_matrices
 
-    d = cfg.design
-    Ts = float(cfg.loop.period)
-    pm = plant_matrices(Robot(cfg.robot), np.asarray(d.operating_point, float), Ts,
-                        sigma_a=cfg.disturbance.sigma_a, sigma_y=cfg.disturbance.sigma_y,
-                        w_e=d.w_e, w_u=d.w_u, method=d.discretisation, estimated=d.estimated)
+    Ts = float(period)
+    pm = plant_matrices(robot, np.asarray(settings.operating_point, float), Ts,
+                        sigma_a=disturbance.sigma_a, sigma_y=disturbance.sigma_y,
+                        w_e=settings.w_e, w_u=settings.w_u, method=settings.discretisation,
+                        estimated=settings.estimated)
     return GeneralizedPlant(A=pm.A, B_w=pm.B_w, B_u=pm.B, C_z=pm.C_z, D_zw=pm.D_zw, D_zu=pm.D_zu,
                             C_y=pm.C, D_yw=pm.D_yw, C_e=pm.C_e, D_ew=pm.D_ew, D_eu=pm.D_eu, dt=Ts)
 
 
-def _settings(cfg: Any) -> dict:
-    """The design settings the result depends on (cache location excluded)."""
-    d = dataclasses.asdict(cfg.design)
+def _period(plant: GeneralizedPlant) -> float:
+    """The sample period [s] the plant was discretised with (required for a design)."""
+    if plant.dt is None:
+        raise DesignError("the generalised plant has no sample period (plant.dt is None)", status="failed")
+    return float(plant.dt)
+
+
+def _settings(settings: DesignConfig, Ts: float) -> dict[str, object]:
+    """The design settings the result depends on (cache location excluded) and the period ``Ts``."""
+    d = dataclasses.asdict(settings)
     for k in ("cache", "cache_dir"):
         d.pop(k)
     d["operating_point"] = list(d["operating_point"])
-    d["Ts"] = float(cfg.loop.period)
+    d["Ts"] = float(Ts)
     return d
 
 
-def design_key(cfg: Any, plant: GeneralizedPlant) -> str:
-    """Cache key: SHA-256 of the format version, the settings and the plant matrices."""
+def design_key(settings: DesignConfig, plant: GeneralizedPlant) -> str:
+    """Cache key: SHA-256 of the format version, the settings (with Ts = ``plant.dt``) and the
+    plant matrices."""
     arrays = {k: v for k, v in plant.matrices().items() if v is not None}
-    return cache.digest({"format": CACHE_FORMAT, "settings": _settings(cfg)}, arrays)
+    return cache.digest({"format": CACHE_FORMAT, "settings": _settings(settings, _period(plant))}, arrays)
 
 
 # ------------------------------------------------------------------ solving
-def _attempts(problem: str, kind: str, d: Any, Ts: float) -> list[tuple[str, dict]]:
+def _attempts(problem: str, kind: str, d: DesignConfig, Ts: float) -> list[tuple[str, dict]]:
     """Formulations to try, in order (see the module docstring)."""
     delta = [("delta", {"delta": Ts})] if d.delta_form else []
     std = [("standard", {"delta": None})]
@@ -213,7 +227,7 @@ def _attempts(problem: str, kind: str, d: Any, Ts: float) -> list[tuple[str, dic
     return plain
 
 
-def _solve(problem: str, kind: str, a: float, plant: GeneralizedPlant, d: Any, Ts: float,
+def _solve(problem: str, kind: str, a: float, plant: GeneralizedPlant, d: DesignConfig, Ts: float,
            progress: Progress):
     """Run the attempts until one passes; returns (result, ProblemRecord)."""
     from rtctrl.aniso import synthesis as syn
@@ -251,8 +265,9 @@ def _filter_weight(plant: GeneralizedPlant, kf: KalmanFilter, estimated: str) ->
     return np.ones(plant.p_e)
 
 
-def design_all(cfg: Any, plant: GeneralizedPlant | None = None, progress: Progress = None) -> RobotDesigns:
-    """Solve every design (no cache). Raises :class:`DesignError` if one cannot be certified.
+def design_all(settings: DesignConfig, plant: GeneralizedPlant, progress: Progress = None) -> RobotDesigns:
+    """Solve every design of ``plant`` (from :func:`robot_plant`, sample period ``plant.dt``) with
+    ``settings`` (no cache). Raises :class:`DesignError` if one cannot be certified.
 
     BLAS is limited to one thread meanwhile: the matrices are tiny, and waking
     OpenBLAS threads costs ~1 ms per call on a loaded 2-core machine (measured:
@@ -261,16 +276,14 @@ def design_all(cfg: Any, plant: GeneralizedPlant | None = None, progress: Progre
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(1):
-        return _design_all(cfg, plant, progress)
+        return _design_all(settings, plant, progress)
 
 
-def _design_all(cfg: Any, plant: GeneralizedPlant | None, progress: Progress) -> RobotDesigns:
+def _design_all(d: DesignConfig, plant: GeneralizedPlant, progress: Progress) -> RobotDesigns:
     from rtctrl.aniso.reference import dc_gain, reference_gain
 
     t0 = time.perf_counter()
-    plant = robot_plant(cfg) if plant is None else plant
-    d = cfg.design
-    Ts = float(cfg.loop.period)
+    Ts = _period(plant)
     kf = kalman(plant)
     wgt = _filter_weight(plant, kf, d.estimated)
     plant_f = plant.replace(C_e=wgt[:, None] * plant.C_e, D_ew=wgt[:, None] * plant.D_ew,
@@ -287,8 +300,8 @@ def _design_all(cfg: Any, plant: GeneralizedPlant | None, progress: Progress) ->
         flts[kind] = FilterDesign(fl.H, fl.G / wgt[:, None], rec)
     return RobotDesigns(Ts=Ts, x_op=np.asarray(d.operating_point, float), a=float(d.a), plant=plant,
                         kalman=kf, reference=refs, output_feedback=ofs, filters=flts,
-                        key=design_key(cfg, plant), design_time=time.perf_counter() - t0,
-                        settings=_settings(cfg))
+                        key=design_key(d, plant), design_time=time.perf_counter() - t0,
+                        settings=_settings(d, Ts))
 
 
 # ------------------------------------------------------------------ cache (de)serialisation
@@ -316,7 +329,8 @@ def _to_cache(dz: RobotDesigns) -> tuple[dict[str, np.ndarray], dict]:
     return arrays, meta
 
 
-def _from_cache(arrays: dict, meta: dict, plant: GeneralizedPlant, key: str, path: str) -> RobotDesigns:
+def _from_cache(arrays: dict[str, np.ndarray], meta: dict, plant: GeneralizedPlant, key: str,
+                path: str) -> RobotDesigns:
     try:
         if meta.get("format") != CACHE_FORMAT:
             raise cache.CacheError(f"cache format {meta.get('format')!r} != {CACHE_FORMAT}")
@@ -342,16 +356,17 @@ def _from_cache(arrays: dict, meta: dict, plant: GeneralizedPlant, key: str, pat
         raise cache.CacheError(f"{path}: incomplete or malformed entry ({exc!r})") from None
 
 
-def load_or_design(cfg: Any, progress: Progress = None, *, force: bool = False) -> RobotDesigns:
-    """The designs of ``cfg`` from the cache if a matching entry exists, else solved (and stored).
+def load_or_design(settings: DesignConfig, plant: GeneralizedPlant, progress: Progress = None, *,
+                   force: bool = False) -> RobotDesigns:
+    """The designs of ``plant`` (from :func:`robot_plant`) with ``settings``: from the cache if a
+    matching entry exists, else solved (and stored).
 
     ``progress(msg)`` receives one line per step (None = silent; cache problems
     then become a :class:`DesignCacheWarning`). ``force`` recomputes and
-    overwrites. With ``design.cache`` false nothing is read or written.
+    overwrites. With ``settings.cache`` false nothing is read or written.
     """
-    plant = robot_plant(cfg)
-    key = design_key(cfg, plant)
-    d = cfg.design
+    d = settings
+    key = design_key(d, plant)
 
     def note(msg: str) -> None:
         if progress:
@@ -374,8 +389,8 @@ def load_or_design(cfg: Any, progress: Progress = None, *, force: bool = False) 
             else:
                 note(f"design cache unusable: {exc}; recomputing")
     if progress:
-        progress(f"designing at x* = {list(d.operating_point)}, Ts = {cfg.loop.period:g} s, a = {d.a:g}")
-    out = design_all(cfg, plant, progress)
+        progress(f"designing at x* = {list(d.operating_point)}, Ts = {_period(plant):g} s, a = {d.a:g}")
+    out = design_all(d, plant, progress)
     if not d.cache:
         return out
     arrays, meta = _to_cache(out)

@@ -15,9 +15,12 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rtctrl.errors import ConfigError
+
+if TYPE_CHECKING:
+    from rtctrl.config import Config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -49,8 +52,8 @@ def _kinds(text: str | None) -> tuple[str, ...]:
     return kinds
 
 
-def run(args: argparse.Namespace, cfg: Any) -> int:
-    from rtctrl.aniso.robot_design import load_or_design
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    from rtctrl.assembly import load_design
     from rtctrl.compare.runner import MISMATCH, run_comparison, tradeoff, with_mismatch, write_outputs
     from rtctrl.compare.table import markdown
 
@@ -61,7 +64,7 @@ def run(args: argparse.Namespace, cfg: Any) -> int:
     if args.duration is not None and not args.duration > 0:
         raise ConfigError("--duration", f"must be > 0, got {args.duration:g}")
     ccfg = with_mismatch(cfg, MISMATCH if args.plant == "mismatch" else None)
-    design = load_or_design(ccfg)
+    design = load_design(ccfg)
     info: dict[str, Any] = {"plant_mode": args.plant}
     if args.tune:
         from rtctrl.compare.tuning import tune, with_tuned

@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rtctrl.config import Config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -12,13 +15,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", "-q", action="store_true", help="print only the table")
 
 
-def run(args: argparse.Namespace, cfg: Any) -> int:
-    from rtctrl.aniso.robot_design import load_or_design
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    from rtctrl.assembly import load_design
 
     def progress(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    designs = load_or_design(cfg, None if args.quiet else progress, force=args.force)
+    designs = load_design(cfg, None if args.quiet else progress, force=args.force)
     x = ", ".join(f"{v:g}" for v in designs.x_op)
     print(f"designs at x* = [{x}], Ts = {designs.Ts:g} s, a = {designs.a:g}, key {designs.key[:16]}")
     print(designs.table())

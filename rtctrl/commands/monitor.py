@@ -18,7 +18,10 @@ import argparse
 import json
 import sys
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from rtctrl.config import Config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -43,7 +46,17 @@ def _complete(snap: dict[str, Any], expect: int) -> bool:
     return len(ready) >= expect
 
 
-def run(args: argparse.Namespace, cfg: Any) -> int:
+def _drive_state_names() -> dict[int, str]:
+    """``drivers.base.DriveState`` code -> name; empty when this machine has no drivers package."""
+    try:
+        from drivers.base import DriveState
+    except ImportError:  # a monitor machine may have no drivers package: codes are shown as numbers
+        return {}
+    return {int(s): s.name for s in DriveState}
+
+
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    """Follow ``args.name`` (default ``telemetry.name``) over zenoh; 0, or 1 when ``--once`` got nothing."""
     from rtctrl.telemetry.monitor import Monitor, render
     from rtctrl.telemetry.session import client_config, open_session
 
@@ -51,9 +64,10 @@ def run(args: argparse.Namespace, cfg: Any) -> int:
     session = open_session(client_config(cfg.telemetry, connect=args.connect, zenoh_config=args.zenoh_config))
     monitor = Monitor(session, name)
     tty = sys.stdout.isatty() and not args.json and not args.once
+    drive_states = _drive_state_names()
 
     def show(snap: dict[str, Any]) -> None:
-        text = json.dumps(snap, indent=1) if args.json else render(snap)
+        text = json.dumps(snap, indent=1) if args.json else render(snap, drive_states)
         print(("\x1b[H\x1b[2J" if tty else "") + text, flush=True)
 
     try:

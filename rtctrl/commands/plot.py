@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rtctrl.config import Config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -12,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dpi", type=int, default=110, help="image resolution (dots per inch)")
 
 
-def run(args: argparse.Namespace, cfg: Any) -> int:
+def run(args: argparse.Namespace, cfg: Config) -> int:
     from rtctrl.recording import plot_recording, read_recording
 
     out = Path(args.out) if args.out else Path(args.file).with_suffix(".png")

@@ -2,7 +2,10 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from rtctrl.config import Config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -11,7 +14,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="where to write the recovered file (default: FILE.recovered.mcap next to FILE)")
 
 
-def run(args: argparse.Namespace, cfg: Any) -> int:
+def run(args: argparse.Namespace, cfg: Config) -> int:
     from rtctrl.recording.recover import recover
 
     report = recover(args.file, args.out, compression=cfg.recording.compression)

@@ -43,7 +43,13 @@ import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from rtctrl.aniso.robot_design import RobotDesigns
+    from rtctrl.config import Config
+    from rtctrl.protocols import Controller
+    from rtctrl.telemetry.sidecar import Sidecar
 
 #: Exit code of a run the safety supervisor stopped.
 EXIT_SAFETY = 3
@@ -60,32 +66,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write the run summary (statistics, tracking, final drive states, events) as JSON")
 
 
-def run(args: argparse.Namespace, cfg: Any) -> int:
+def run(args: argparse.Namespace, cfg: Config) -> int:
     """Run the daemon; returns the exit code (0 done or stopped by a signal, 3 safety stop)."""
-    from drivers import open_drives
-    from rtctrl.control.factory import build_controller
-    from rtctrl.errors import ConfigError
+    from rtctrl.assembly import Assembly
+    from rtctrl.config import with_value
     from rtctrl.loop.clock import MonotonicClock
-    from rtctrl.loop.runner import StopRequest, run as run_loop
+    from rtctrl.loop.runner import StopRequest
     from rtctrl.loop.sinks import EventLog
 
     if args.duration is not None:  # the plant prepares its disturbance for the run length
-        if not args.duration > 0:
-            raise ConfigError("--duration", f"must be > 0 s, got {args.duration:g}")
-        cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, duration=args.duration))
+        cfg = with_value(cfg, "loop.duration", args.duration, "--duration")
     stop = StopRequest()
     previous = {sig: signal.signal(sig, lambda s, _f: stop.set(f"signal {signal.Signals(s).name}"))
                 for sig in (signal.SIGINT, signal.SIGTERM)}
     sidecar = record_path = drives = None
     try:
-        design = None
-        if cfg.controller.kind != "computed_torque":      # the one law without an offline design
-            from rtctrl.aniso.robot_design import load_or_design
-
-            design = load_or_design(cfg)
-        controller = build_controller(cfg, design)
+        parts = Assembly(cfg)
+        design = parts.design()
+        controller = parts.controller(design)
         sidecar, record_path = _start_sidecar(args, cfg, controller, design)
-        drives = open_drives(cfg)
+        drives = parts.drives()
         drives.configure()
         if stop.requested:  # a signal during the set-up (design, sidecar, bus): never enable the drives
             print(f"rtctrl run: {stop.reason} before the loop started: drives not enabled", flush=True)
@@ -95,9 +95,8 @@ def run(args: argparse.Namespace, cfg: Any) -> int:
               f"period {cfg.loop.period * 1e3:g} ms: loop starting", flush=True)
         log = EventLog()
         sinks = [log] if sidecar is None else [log, sidecar.sink]
-        result = run_loop(cfg, clock=MonotonicClock(cfg.loop.spin), drives=drives, controller=controller,
-                          sinks=sinks, stop=stop,
-                          commands=sidecar if cfg.telemetry.commands else None)
+        result = parts.run(clock=MonotonicClock(cfg.loop.spin), drives=drives, controller=controller,
+                           sinks=sinks, stop=stop, commands=sidecar if cfg.telemetry.commands else None)
     finally:
         if drives is not None:
             drives.shutdown()
@@ -118,7 +117,8 @@ def run(args: argparse.Namespace, cfg: Any) -> int:
     return 0
 
 
-def _start_sidecar(args: argparse.Namespace, cfg: Any, controller: Any, design: Any) -> tuple[Any, Path | None]:
+def _start_sidecar(args: argparse.Namespace, cfg: Config, controller: Controller,
+                   design: RobotDesigns | None) -> tuple[Sidecar | None, Path | None]:
     """Start the recording / telemetry process when either is wanted (not RT): (sidecar or None, file)."""
     record = args.record is not None or cfg.recording.enabled
     if not record and not cfg.telemetry.enabled:
@@ -134,12 +134,13 @@ def _start_sidecar(args: argparse.Namespace, cfg: Any, controller: Any, design: 
     if design is not None:
         info["design"] = design_info(design)
     info["host"] = host_info()        # of this, the loop's, process (the sidecar runs niced, elsewhere)
-    sidecar = Sidecar(cfg, record_path=path, run_info=info)
+    sidecar = Sidecar(cfg.telemetry, cfg.recording, record_path=path, config_doc=cfg.to_dict(), run_info=info,
+                      hist_bin=cfg.loop.hist_bin, hist_max=cfg.loop.hist_max, loop_cpu=cfg.loop.realtime.cpu)
     sidecar.start()
     return sidecar, path
 
 
-def design_info(design: Any) -> dict[str, Any]:
+def design_info(design: RobotDesigns) -> dict[str, Any]:
     """The robot design as a metadata document: cache key, a, Ts, operating point, and per
     ``<group>/<kind>`` (reference, output_feedback, filters x h2, hinf, ha) every gain matrix
     and its synthesis record (gamma, achieved, status, ...)."""

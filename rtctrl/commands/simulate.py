@@ -25,9 +25,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace, cfg: Config) -> int:
     """Run the simulation and print the figures; returns 0 (3 after a safety stop)."""
     from rtctrl.compare.runner import run_controller
+    from rtctrl.config import with_value
     from rtctrl.metrics import format_table
 
-    out = run_controller(cfg, duration=args.duration)    # designs from the cache, or solved now
+    if args.duration is not None:
+        cfg = with_value(cfg, "loop.duration", args.duration, "--duration")
+    out = run_controller(cfg)    # designs from the cache, or solved now
     Ts = cfg.loop.period
     cycles = len(out.records)
     print(f"simulate: {cfg.controller.kind} on the nonlinear plant, {cfg.trajectory.kind}, Ts = {Ts * 1e3:g} ms, "

@@ -11,7 +11,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from rtctrl.config import Config
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -84,10 +87,13 @@ def _histogram_lines(h: dict[str, Any], rows: int = 20) -> list[str]:
     return out
 
 
-def run(args: argparse.Namespace, cfg: Any) -> int:
+def run(args: argparse.Namespace, cfg: Config) -> int:
+    """Print the statistics of ``args.file``; a parameter the recording lacks takes the built-in default
+    (never ``cfg``'s: the report describes the recorded run)."""
+    from rtctrl.config import Config
     from rtctrl.recording import read_recording, recording_stats
 
-    s = recording_stats(read_recording(args.file))
+    s = recording_stats(read_recording(args.file), Config().to_dict())
     if args.json:
         print(json.dumps(s, indent=1))
     else:

@@ -17,13 +17,19 @@ Not RT-safe (offline only).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import TYPE_CHECKING, Mapping, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from rtctrl.metrics import PHASES
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.patches import Rectangle
+
+    from rtctrl.model import Robot
 
 _DPI = 80
 _WINDOW_COLOR = "#f4c7a1"
@@ -35,7 +41,7 @@ def _new_figure(width: float, height: float) -> Figure:
     return fig
 
 
-def _shade(ax, window: tuple[float, float] | None) -> None:
+def _shade(ax: Axes, window: tuple[float, float] | None) -> None:
     if window is not None:
         ax.axvspan(window[0], window[1], color=_WINDOW_COLOR, alpha=0.5, lw=0)
 
@@ -88,7 +94,7 @@ def plot_run(
 
 def plot_workspace(
     path: Path,
-    robot,
+    robot: Robot,
     reference: np.ndarray,
     paths: Mapping[str, np.ndarray],
     *,
@@ -146,7 +152,7 @@ def _magnification(max_dev: float, shown: float = 0.012) -> float:
     return float(decade * max(m for m in (1, 2, 5) if m * decade <= raw))
 
 
-def _square(half: float):
+def _square(half: float) -> Rectangle:
     from matplotlib.patches import Rectangle
 
     return Rectangle((-half, -half), 2 * half, 2 * half, fill=False, ls=":", color="0.5",

@@ -1,6 +1,6 @@
 """Run every controller on the same plant, trajectory and disturbance; write table and figures.
 
-Each controller runs through :func:`rtctrl.loop.runner.simulate` (the one offline
+Each controller runs through :func:`rtctrl.assembly.simulate` (the one offline
 path: :func:`rtctrl.loop.runner.run`, the daemon's loop code, read -> update -> write,
 on a :class:`~rtctrl.loop.clock.SimulatedClock` with the ``sim`` drive backend
 stepping the nonlinear plant). :func:`run_controller` is also ``rtctrl simulate``.
@@ -11,7 +11,7 @@ All runs share:
 * the configured 'S' reference (``trajectory``),
 * the seeded disturbance with its artificial increase (``disturbance``; the same
   seed, hence the same sequence, for every controller),
-* one offline design (:func:`rtctrl.aniso.robot_design.load_or_design`).
+* one offline design (:func:`rtctrl.assembly.load_design`, cached).
 
 Only ``controller.kind`` differs between the runs. The true tool positions are
 taken from the plant (a simulation knows them), so the errors in the table are
@@ -26,11 +26,18 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence, TextIO
+from typing import TYPE_CHECKING, Any, Callable, Sequence, TextIO
 
 import numpy as np
 
+from rtctrl import assembly
 from rtctrl.metrics import disturbance_window, tracking_metrics
+
+if TYPE_CHECKING:
+    from rtctrl.aniso.robot_design import RobotDesigns
+    from rtctrl.config import Config
+    from rtctrl.protocols import Controller
+    from sim_hw.plant import Plant
 
 #: Controller kinds in the order of the paper's figures: Fig. 2 (H2, H-inf, H_a),
 #: Fig. 3 (MPC), Fig. 4 (tuned MPC), MPC + H_a attenuation (eq. 30), Fig. 5 (proposed).
@@ -98,19 +105,19 @@ class ProgressBar:
         self.stream.flush()
 
 
-def with_mismatch(cfg: Any, mismatch: dict[str, float] | None = MISMATCH) -> Any:
+def with_mismatch(cfg: Config, mismatch: dict[str, float] | None = MISMATCH) -> Config:
     """``cfg`` with the ``plant`` keys of ``mismatch`` replaced (None: unchanged)."""
     if not mismatch:
         return cfg
     return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, **mismatch))
 
 
-def with_controller(cfg: Any, **changes: Any) -> Any:
+def with_controller(cfg: Config, **changes: Any) -> Config:
     """``cfg`` with the ``controller`` keys of ``changes`` replaced."""
     return dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, **changes))
 
 
-def with_kind(cfg: Any, kind: str) -> Any:
+def with_kind(cfg: Config, kind: str) -> Config:
     """``cfg`` with ``controller.kind = kind``."""
     return with_controller(cfg, kind=kind)
 
@@ -134,7 +141,7 @@ class _TruthSink:
         self._last = np.full(2, np.nan)
         self._last_t = np.nan
 
-    def attach(self, plant: Any) -> Any:
+    def attach(self, plant: Plant) -> Plant:
         """Wrap ``plant.encoder_angles`` to note the true position at each read; returns the plant."""
         sample = plant.encoder_angles
 
@@ -161,28 +168,25 @@ class _TruthSink:
         pass
 
 
-def run_controller(cfg: Any, design: Any = None, *, duration: float | None = None,
+def run_controller(cfg: Config, design: RobotDesigns | None = None, *, duration: float | None = None,
                    progress: Callable[[int, int], None] | None = None,
-                   controller: Any = None) -> RunOutput:
+                   controller: Controller | None = None) -> RunOutput:
     """Run ``cfg.controller.kind`` once on the simulated plant through the daemon's loop.
 
     ``cfg`` is used as given (apply :func:`with_mismatch` / :func:`with_kind` before);
     ``design`` the robot design (loaded when None and the kind needs one);
     ``controller`` the controller to run (built from ``cfg`` and ``design`` when None,
-    e.g. a timing proxy in a benchmark). The run is :func:`rtctrl.loop.runner.simulate`
-    (``duration`` s, default :func:`rtctrl.loop.runner.run_length`), its plant
+    e.g. a timing proxy in a benchmark). The run is :func:`rtctrl.assembly.simulate`
+    (``duration`` s, default :func:`rtctrl.assembly.run_length`), its plant
     observed by a :class:`_TruthSink`; the metrics use the true positions, the phases
     the plant's time.
     """
-    from rtctrl.loop.runner import run_cycles, simulate
-
     if controller is None:
-        from rtctrl.control.factory import build_controller
-
-        controller = build_controller(cfg, design)
-    truth = _TruthSink(run_cycles(cfg, duration))
+        controller = assembly.build_controller(cfg, design)
+    truth = _TruthSink(assembly.run_cycles(cfg, duration))
     wall0 = time.perf_counter()
-    res = simulate(cfg, controller, progress, duration=duration, sinks=[truth], plant_hook=truth.attach)
+    res = assembly.simulate(cfg, controller, progress, duration=duration, sinks=[truth],
+                            plant_hook=truth.attach)
     wall = time.perf_counter() - wall0
     records = np.array(res.records)
     position = truth.buf[: truth.n].copy()
@@ -191,14 +195,12 @@ def run_controller(cfg: Any, design: Any = None, *, duration: float | None = Non
     return RunOutput(cfg.controller.kind, records, position, metrics, res.reason, res.safety_text, wall)
 
 
-def _run_plan(plan: Sequence[tuple[str, Any]], design: Any, duration: float | None,
+def _run_plan(plan: Sequence[tuple[str, Config]], design: RobotDesigns, duration: float | None,
               progress: bool, stream: TextIO | None) -> list[RunOutput]:
     """Run each (label, cfg) of ``plan`` with one progress bar over all of them."""
-    from rtctrl.loop.runner import run_cycles
-
     bar = None
     if progress:
-        total = sum(run_cycles(c, duration) for _, c in plan)
+        total = sum(assembly.run_cycles(c, duration) for _, c in plan)
         bar = ProgressBar(total, stream)
     outs = []
     for label, c in plan:
@@ -215,25 +217,17 @@ def _run_plan(plan: Sequence[tuple[str, Any]], design: Any, duration: float | No
     return outs
 
 
-def design_for(cfg: Any, design: Any = None) -> Any:
-    """``design`` itself, or when None the robot design of ``cfg`` (``load_or_design``, cached)."""
-    if design is None:
-        from rtctrl.aniso.robot_design import load_or_design
-
-        design = load_or_design(cfg)
-    return design
-
-
-def run_comparison(cfg: Any, kinds: Sequence[str] = KINDS, *, design: Any = None,
+def run_comparison(cfg: Config, kinds: Sequence[str] = KINDS, *, design: RobotDesigns | None = None,
                    duration: float | None = None, progress: bool = True,
                    stream: TextIO | None = None) -> list[RunOutput]:
     """Run every kind on ``cfg`` (taken as given: same plant, reference, disturbance).
 
-    The design is loaded once (``load_or_design(cfg)``) and shared. With
-    ``progress`` a bar over all runs is drawn on ``stream`` (stderr).
+    The design (when None: :func:`rtctrl.assembly.load_design` of ``cfg``, cached) is
+    shared by every run. With ``progress`` a bar over all runs is drawn on ``stream`` (stderr).
     """
     plan = [(kind, with_kind(cfg, kind)) for kind in kinds]
-    return _run_plan(plan, design_for(cfg, design), duration, progress, stream)
+    design = assembly.load_design(cfg) if design is None else design
+    return _run_plan(plan, design, duration, progress, stream)
 
 
 #: Default sweeps of :func:`tradeoff`: the MPC's torque weight, the proposed law's Q_dU.
@@ -241,27 +235,28 @@ TRADEOFF_Q_U: tuple[float, ...] = (3e-4, 1e-3, 3e-3, 1e-2)
 TRADEOFF_Q_DU: tuple[float, ...] = (0.0, 3e-4, 1e-3, 3e-3, 1e-2)
 
 
-def tradeoff(cfg: Any, design: Any = None, *, q_u: Sequence[float] = TRADEOFF_Q_U,
+def tradeoff(cfg: Config, design: RobotDesigns | None = None, *, q_u: Sequence[float] = TRADEOFF_Q_U,
              q_du: Sequence[float] = TRADEOFF_Q_DU, duration: float | None = None,
              progress: bool = True, stream: TextIO | None = None) -> list[dict[str, Any]]:
     """Weight sweeps on the comparison's plant and disturbance, for the trade-off figure.
 
     Conventional MPC (``mpc``) with ``controller.q_u`` = each value of ``q_u`` (all four
     drives), and the proposed law (``mpc_ha_reference``) with ``controller.q_du`` = each
-    value of ``q_du`` at the configured q_u. Returns one dict per run: kind, param,
-    value, reason and the run's metrics.
+    value of ``q_du`` at the configured q_u; ``design`` as in :func:`run_comparison`.
+    Returns one dict per run: kind, param, value, reason and the run's metrics.
     """
     points = [("mpc", "q_u", float(v)) for v in q_u] + [("mpc_ha_reference", "q_du", float(v)) for v in q_du]
     plan = []
     for kind, param, value in points:
         c = with_kind(cfg, kind)
         plan.append((f"{kind} {param}={value:g}", with_controller(c, **{param: (value,) * 4})))
-    outs = _run_plan(plan, design_for(cfg, design), duration, progress, stream)
+    design = assembly.load_design(cfg) if design is None else design
+    outs = _run_plan(plan, design, duration, progress, stream)
     return [{"kind": kind, "param": param, "value": value, "reason": out.reason, **out.metrics}
             for (kind, param, value), out in zip(points, outs)]
 
 
-def write_outputs(out_dir: Path, cfg: Any, runs: Sequence[RunOutput], *,
+def write_outputs(out_dir: Path, cfg: Config, runs: Sequence[RunOutput], *,
                   sweep: Sequence[dict[str, Any]] | None = None,
                   extra_info: dict[str, Any] | None = None) -> list[Path]:
     """Write the table (metrics.csv, metrics.md), the figures and run_info.json into ``out_dir``.
@@ -271,7 +266,6 @@ def write_outputs(out_dir: Path, cfg: Any, runs: Sequence[RunOutput], *,
     (from :func:`tradeoff`) also ``tradeoff.csv`` and ``tradeoff.png``. Returns the paths.
     """
     from rtctrl.compare import figures, table
-    from rtctrl.model import Robot
     from rtctrl.model.disturbance import DisturbanceGenerator
 
     out_dir = Path(out_dir)
@@ -293,7 +287,7 @@ def write_outputs(out_dir: Path, cfg: Any, runs: Sequence[RunOutput], *,
         written.append(path)
     ref = runs[0].records["r"]
     path = out_dir / "workspace.png"
-    figures.plot_workspace(path, Robot(cfg.robot), ref, {r.kind: r.position for r in runs})
+    figures.plot_workspace(path, assembly.Assembly(cfg).robot, ref, {r.kind: r.position for r in runs})
     written.append(path)
     n = len(runs[0].records)
     w = DisturbanceGenerator(cfg.disturbance, period).all(n)

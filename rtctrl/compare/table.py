@@ -8,7 +8,7 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Mapping, Sequence
 
 from rtctrl.metrics import METRICS, PHASES, metric_keys
 
@@ -32,7 +32,7 @@ def write_csv(path: Path, rows: Mapping[str, Mapping[str, float]]) -> None:
             w.writerow([kind] + [repr(float(m[k])) for k in keys])
 
 
-def write_sweep_csv(path: Path, sweep: list[dict]) -> None:
+def write_sweep_csv(path: Path, sweep: Sequence[Mapping[str, Any]]) -> None:
     """CSV of a weight sweep (:func:`rtctrl.compare.runner.tradeoff`): kind, param, value, reason, metrics."""
     keys = ["kind", "param", "value", "reason"] + metric_keys()
     with open(path, "w", newline="") as fh:

@@ -30,9 +30,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
-from rtctrl.compare.runner import design_for, run_controller, with_controller, with_kind
+from rtctrl import assembly
+from rtctrl.compare.runner import run_controller, with_controller, with_kind
+
+if TYPE_CHECKING:
+    from rtctrl.aniso.robot_design import RobotDesigns
+    from rtctrl.config import Config
 
 #: search bounds of the log10 variables
 BOUNDS: dict[str, tuple[float, float]] = {"q_u": (-6.0, 0.0), "q_yr_y": (-2.0, 2.0)}
@@ -73,7 +78,7 @@ def criterion(m: dict[str, float], base: dict[str, float]) -> float:
     return m["e_norm_rms_all"] / base["e_norm_rms_all"] + m["u_rms_all"] / base["u_rms_all"] + m["du_rms_all"] / base["du_rms_all"]
 
 
-def calibration_config(cfg: Any, seed_offset: int = 1000) -> Any:
+def calibration_config(cfg: Config, seed_offset: int = 1000) -> Config:
     """``cfg`` with the disturbance and plant encoder-noise seeds moved by ``seed_offset``."""
     return dataclasses.replace(
         cfg,
@@ -81,24 +86,25 @@ def calibration_config(cfg: Any, seed_offset: int = 1000) -> Any:
         plant=dataclasses.replace(cfg.plant, seed=cfg.plant.seed + seed_offset))
 
 
-def with_tuned(cfg: Any, q_yr: tuple[float, ...], q_u: tuple[float, ...]) -> Any:
+def with_tuned(cfg: Config, q_yr: tuple[float, ...], q_u: tuple[float, ...]) -> Config:
     """``cfg`` with the tuned-MPC weights ``controller.tuned.q_yr`` / ``q_u`` replaced."""
     return with_controller(cfg, tuned=dataclasses.replace(cfg.controller.tuned, q_yr=tuple(q_yr), q_u=tuple(q_u)))
 
 
-def _weights(cfg: Any, z: dict[str, float]) -> tuple[tuple[float, float], tuple[float, ...]]:
+def _weights(cfg: Config, z: dict[str, float]) -> tuple[tuple[float, float], tuple[float, ...]]:
     q_yr = (float(cfg.controller.q_yr[0]), 10.0 ** z["q_yr_y"])
     q_u = (10.0 ** z["q_u"],) * 4
     return q_yr, q_u
 
 
-def tune(cfg: Any, design: Any = None, *, seed_offset: int = 1000, duration: float | None = None,
-         log: Callable[[str], None] | None = None) -> TuningResult:
+def tune(cfg: Config, design: RobotDesigns | None = None, *, seed_offset: int = 1000,
+         duration: float | None = None, log: Callable[[str], None] | None = None) -> TuningResult:
     """Search the tuned-MPC weights (see the module docstring). ``cfg`` is the comparison's
-    configuration (plant mismatch already applied); ``log`` receives one line per evaluation.
+    configuration (plant mismatch already applied); ``design`` its robot design (when None:
+    :func:`rtctrl.assembly.load_design`, cached); ``log`` receives one line per evaluation.
     """
     cal = calibration_config(cfg, seed_offset)
-    design = design_for(cal, design)
+    design = assembly.load_design(cal) if design is None else design
     base = run_controller(with_kind(cal, "mpc"), design, duration=duration).metrics
     cache: dict[tuple[float, float], tuple[float, dict[str, float]]] = {}
     evaluations: list[dict[str, Any]] = []

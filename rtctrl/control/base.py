@@ -36,7 +36,7 @@ class Controller(ABC):
         ``k`` is the reference index: the reference is sampled at t = k·Ts (the
         runner's trajectory clock; 0 at :meth:`reset`), ``fb`` a
         :class:`drivers.base.Feedback` (reads ``fb.angle`` (4,) rad), ``rec`` a
-        cycle record (:data:`rtctrl.loop.record.CYCLE_DTYPE` element) or None;
+        cycle record (:data:`rtctrl.record.CYCLE_DTYPE` element) or None;
         the controller writes its fields ``y, xhat, r, u_r, u_a, u,
         solver_status, sqrt_j``. RT-safe: FK, estimator and law only, into
         preallocated arrays. The returned array may be reused by the next

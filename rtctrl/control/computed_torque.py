@@ -17,7 +17,7 @@ import numpy as np
 
 from rtctrl.control.base import Controller
 from rtctrl.control.torque_limits import saturate
-from rtctrl.loop.record import SolverStatus
+from rtctrl.record import SolverStatus
 from rtctrl.model import Robot
 from rtctrl.model.kinematics import solve_sym2
 from rtctrl.model.trajectory import Reference

@@ -10,9 +10,8 @@ Every controller runs the same cycle (:meth:`EstimatingController.update`)::
     estimator.predict(A_k, B_k, u_k, u_r,k)            x̂_{k+1|k}
 
 and writes y, xhat (= x̂_{k|k}), r (= r_k), u_r, u_a, u, solver_status, sqrt_j into the
-cycle record. :meth:`update` is RT-safe (preallocated arrays, numpy/LAPACK only); it
-raises :class:`~rtctrl.errors.EstimatorDivergedError` once the estimator has diverged
-(the runner turns it into an estimator safety stop).
+cycle record. :meth:`update` is RT-safe (preallocated arrays, numpy/LAPACK only). Whether
+the estimate stays plausible is judged by the loop's supervisor from the record (y, xhat).
 """
 from __future__ import annotations
 
@@ -26,7 +25,7 @@ from rtctrl.control.estimator import Estimator
 from rtctrl.control.ha_laws import AttenuationController, ReferenceLaw
 from rtctrl.control.mpc import MpcProblem
 from rtctrl.control.torque_limits import TorqueLimiter, saturate
-from rtctrl.loop.record import SolverStatus
+from rtctrl.record import SolverStatus
 
 C_POS = np.hstack([np.eye(2), np.zeros((2, 2))])   # y = C x: the tool position
 
@@ -76,9 +75,6 @@ class EstimatingController(Controller):
         est = self.estimator
         y = self.robot.fk(fb.angle)
         x = est.correct(y)
-        if est.diverged:
-            self.u[:] = 0.0
-            est.raise_if_diverged()
         self.robot.sdc_discrete_into(est.linearisation_point, self.Ts, self.A, self.B)
         w = self._Rbuf.shape[0]
         if 0 <= k <= self._table.shape[0] - w:

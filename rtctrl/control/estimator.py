@@ -31,16 +31,14 @@ anisotropic estimator matched to the white disturbance, gives 0.090 mm estimatio
 0.0157 N m RMS torque increments; the a = 0.5 anisotropic filter (``design``) 0.138 mm and
 0.0695 N m (4.4x the chatter, spec §10 saw 1.7-6x) at the same tracking error.
 
-Divergence: a non-finite value, or |ν| > ``innovation_limit`` for ``limit_cycles``
-consecutive cycles, sets :attr:`diverged` (sticky until :meth:`reset`).
+Whether the estimate is still plausible is the safety supervisor's one divergence rule
+(:mod:`rtctrl.loop.supervisor`, keys ``loop.divergence_*``), applied to the cycle record.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from rtctrl.errors import ControlError, EstimatorDivergedError
+from rtctrl.errors import ControlError
 
 FORMS = ("absolute", "deviation")
 
@@ -52,8 +50,7 @@ class Estimator:
     :attr:`linearisation_point` (x̂_{k|k} or x*_k), then :meth:`predict`. RT-safe.
     """
 
-    def __init__(self, H: np.ndarray, G: np.ndarray, C: np.ndarray, *, form: str = "absolute",
-                 innovation_limit: float = np.inf, limit_cycles: int = 1) -> None:
+    def __init__(self, H: np.ndarray, G: np.ndarray, C: np.ndarray, *, form: str = "absolute") -> None:
         if form not in FORMS:
             raise ControlError(f"unknown estimator form {form!r} (known: {', '.join(FORMS)})")
         self.C = np.array(C, dtype=float)
@@ -62,16 +59,12 @@ class Estimator:
         self.G = np.array(G, dtype=float).reshape(n, p)
         self.form = form
         self.n, self.p = n, p
-        self.innovation_limit = float(innovation_limit)
-        self.limit_cycles = int(limit_cycles)
         self.x_pred = np.zeros(n)      # x̂_{k|k-1} (absolute coordinates in both forms)
         self.x_filt = np.zeros(n)      # x̂_{k|k}
         self.x_nom = np.zeros(n)       # x*_k (deviation form)
         self.nu = np.zeros(p)          # innovation ν_k
         self._t = np.zeros(n)
         self._du = None
-        self.diverged = False
-        self._over = 0
 
     def reset(self, x0: np.ndarray) -> None:
         """Start from x̂_{0|-1} = x*_0 = x0 (n,)."""
@@ -79,8 +72,6 @@ class Estimator:
         self.x_filt[:] = x0
         self.x_nom[:] = x0
         self.nu[:] = 0.0
-        self.diverged = False
-        self._over = 0
 
     @property
     def linearisation_point(self) -> np.ndarray:
@@ -93,7 +84,6 @@ class Estimator:
         np.subtract(y, self.nu, out=self.nu)
         np.matmul(self.G, self.nu, out=self.x_filt)
         self.x_filt += self.x_pred
-        self._check()
         return self.x_filt
 
     def predict(self, A: np.ndarray, B: np.ndarray, u: np.ndarray, u_r: np.ndarray | None = None) -> None:
@@ -115,25 +105,3 @@ class Estimator:
             self.x_nom[:] = nom
         t += self.H @ self.nu
         self.x_pred[:] = t
-
-    def _check(self) -> None:
-        if self.diverged:
-            return
-        nu2 = float(self.nu @ self.nu)
-        if not (math.isfinite(nu2) and math.isfinite(float(self.x_filt.sum()))):
-            self.diverged = True                              # NaN/inf propagate into both sums
-            return
-        if nu2 > self.innovation_limit ** 2:
-            self._over += 1
-            if self._over >= self.limit_cycles:
-                self.diverged = True
-        else:
-            self._over = 0
-
-    def raise_if_diverged(self) -> None:
-        """Raise :class:`EstimatorDivergedError` (not RT: builds a message) once diverged."""
-        if self.diverged:
-            raise EstimatorDivergedError(
-                f"state estimate diverged: innovation |y - C x_hat| = {float(np.linalg.norm(self.nu)):.3g} m "
-                f"(limit {self.innovation_limit:g} m for {self.limit_cycles} cycles), "
-                f"x_hat = {np.array2string(self.x_filt, precision=4)}")

@@ -1,12 +1,15 @@
-"""Build the configured controller (``controller.kind``) from the config and the offline design.
+"""Build a controller of ``controller.kind`` from its settings, explicit values and gains.
 
 Everything is prepared here, once, offline: gains, prediction-matrix buffers, gather
 indices, weights. The controller's :meth:`update` then only evaluates the model and the law.
+The builder of each kind is chosen through the one kinds table
+(:data:`rtctrl.control.settings.KINDS`); the composition root (:mod:`rtctrl.assembly`)
+supplies the robot, the reference, the period and the design's gains.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -16,9 +19,16 @@ from rtctrl.control.controllers import (C_POS, MpcAttenuationController, MpcCont
 from rtctrl.control.estimator import Estimator
 from rtctrl.control.ha_laws import AttenuationController, ReferenceLaw
 from rtctrl.control.mpc import MpcProblem
-from rtctrl.control.settings import KINDS
+from rtctrl.control.settings import KINDS, ControllerConfig
 from rtctrl.control.torque_limits import TorqueLimiter
 from rtctrl.errors import ConfigError, ControlError
+
+if TYPE_CHECKING:
+    from rtctrl.aniso.robot_design import RobotDesigns
+    from rtctrl.aniso.statespace import GeneralizedPlant
+    from rtctrl.model import Robot
+    from rtctrl.model.settings import DisturbanceConfig
+    from rtctrl.model.trajectory import Reference
 
 
 @dataclass(frozen=True)
@@ -54,22 +64,25 @@ def filtered_state_gain(H: np.ndarray, G: np.ndarray | None, A: np.ndarray) -> n
     return Gx
 
 
-def centre_plant(cfg: Any, x_op: np.ndarray | None = None) -> Any:
-    """The generalised plant (2) frozen at x_op (default: the centre at rest), C_e = I. Not RT."""
+def centre_plant(robot: Robot, period: float, disturbance: DisturbanceConfig,
+                 x_op: np.ndarray | None = None) -> GeneralizedPlant:
+    """The generalised plant (2) frozen at x_op (default: the centre at rest), C_e = I. Not RT.
+
+    ``period`` s is the sampling time; the disturbance gains come from ``disturbance``
+    (``sigma_a``, ``sigma_y``).
+    """
     from rtctrl.aniso.statespace import GeneralizedPlant
-    from rtctrl.model import Robot
     from rtctrl.model.matrices import plant_matrices
 
     x_op = np.zeros(4) if x_op is None else np.asarray(x_op, dtype=float)
-    pm = plant_matrices(Robot(cfg.robot), x_op, cfg.loop.period, sigma_a=cfg.disturbance.sigma_a,
-                        sigma_y=cfg.disturbance.sigma_y, estimated="state")
+    pm = plant_matrices(robot, x_op, period, sigma_a=disturbance.sigma_a, sigma_y=disturbance.sigma_y,
+                        estimated="state")
     return GeneralizedPlant(A=pm.A, B_w=pm.B_w, B_u=pm.B, C_z=pm.C_z, D_zw=pm.D_zw, D_zu=pm.D_zu,
-                            C_y=pm.C, D_yw=pm.D_yw, C_e=pm.C_e, D_ew=pm.D_ew, D_eu=pm.D_eu,
-                            dt=cfg.loop.period)
+                            C_y=pm.C, D_yw=pm.D_yw, C_e=pm.C_e, D_ew=pm.D_ew, D_eu=pm.D_eu, dt=period)
 
 
-def classical_gains(cfg: Any, with_attenuation: bool = False) -> Gains:
-    """Design-free a = 0 gains on the centre model (tests, benchmarks, a fallback). Not RT.
+def classical_gains(gp: GeneralizedPlant, with_attenuation: bool = False) -> Gains:
+    """Design-free a = 0 gains of the plant ``gp`` (tests, benchmarks, a fallback). Not RT.
 
     K_x: LQR (H2 state feedback) of the robot's z (spec robot.md §3.7); K_r = the minimum-norm
     right inverse of the DC gain C (I − A − BK_x)⁻¹B (unit DC gain r -> y, formulation (d) of
@@ -78,7 +91,6 @@ def classical_gains(cfg: Any, with_attenuation: bool = False) -> Gains:
     """
     from rtctrl.aniso.classical import kalman, lqr
 
-    gp = centre_plant(cfg)
     K, _ = lqr(gp)
     A, B, C = gp.A, gp.B_u, gp.C_y
     K_r = np.linalg.pinv(C @ np.linalg.solve(np.eye(4) - A - B @ K, B))
@@ -87,41 +99,20 @@ def classical_gains(cfg: Any, with_attenuation: bool = False) -> Gains:
     return Gains(K_x=K, K_r=K_r, H=kf.H, G=kf.G, attenuation=att)
 
 
-def build_controller(cfg: Any, design: Any = None) -> Controller:
-    """The controller of ``cfg.controller.kind`` (limits from ``cfg.robot.u_max``,
-    period ``cfg.loop.period``).
-
-    ``design``: the result of :func:`rtctrl.aniso.robot_design.load_or_design` (loaded
-    when None; not needed for computed_torque). Not RT (builds everything once).
-    """
-    kind = cfg.controller.kind
-    if kind not in KINDS:
-        raise ConfigError("controller.kind", f"must be one of {', '.join(KINDS)}; got {kind!r}")
-    if kind == "computed_torque":
-        from rtctrl.control.computed_torque import ComputedTorqueController
-        from rtctrl.model import Robot
-        from rtctrl.model.trajectory import Reference
-        return ComputedTorqueController(Robot(cfg.robot), Reference(cfg.trajectory), cfg.loop.period,
-                                        u_max=cfg.robot.u_max)
-    if design is None:
-        from rtctrl.aniso.robot_design import load_or_design
-        design = load_or_design(cfg)
-    return make_controller(cfg, gains_from_design(cfg, design))
-
-
-def gains_from_design(cfg: Any, design: Any) -> Gains:
-    """Pick the gains of ``cfg.controller`` (kind, ha_design, estimator) out of a robot design.
+def gains_from_design(settings: ControllerConfig, design: RobotDesigns) -> Gains:
+    """Pick the gains of ``settings`` (kind, ha_design, estimator) out of a robot design.
 
     Reads ``design.reference[kind]`` (K_x, K_r), ``design.output_feedback[kind]``
     (A_c, B_c, C_c, D_c), ``design.filters[kind]`` / ``design.kalman`` (H, G) and
     ``design.plant.A`` (the design point); see :mod:`rtctrl.aniso.robot_design`.
     """
-    cc = cfg.controller
-    law_kind = cc.kind if cc.kind in ("ha", "h2", "hinf") else cc.ha_design
+    cc = settings
+    family = _kind(cc.kind).family
+    law_kind = cc.kind if family == "reference_law" else cc.ha_design
     ref = _pick(design, "reference", law_kind)
     flt = design.kalman if cc.estimator == "kalman" else _pick(design, "filters", law_kind)
     att = None
-    if cc.kind == "mpc_ha_attenuation":
+    if family == "attenuation":
         of = _pick(design, "output_feedback", law_kind)
         att = (of.A_c, of.B_c, of.C_c, of.D_c)
     A = np.asarray(design.plant.A, dtype=float)
@@ -136,36 +127,68 @@ def _pick(design: Any, table: str, kind: str) -> Any:
     return entries[kind]
 
 
-def make_controller(cfg: Any, gains: Gains, *, robot: Any = None, reference: Any = None) -> Controller:
-    """Assemble the controller of ``cfg.controller.kind`` from explicit gains. Not RT.
+def _kind(kind: str) -> Any:
+    try:
+        return KINDS[kind]
+    except KeyError:
+        raise ConfigError("controller.kind", f"must be one of {', '.join(KINDS)}; got {kind!r}") from None
 
-    ``robot`` (default ``Robot(cfg.robot)``) and ``reference`` (default
-    ``Reference(cfg.trajectory)``) may be injected (tests, comparisons).
+
+def make_controller(settings: ControllerConfig, gains: Gains | None, *, robot: Robot, reference: Reference,
+                    period: float, u_max: float) -> Controller:
+    """The controller of ``settings.kind`` from explicit gains (None for a kind without a design). Not RT.
+
+    ``robot`` provides the model and FK, ``reference`` the trajectory, ``period`` s the
+    sampling time, ``u_max`` N m the torque limit of every drive.
     """
-    from rtctrl.model import Robot
-    from rtctrl.model.trajectory import Reference
+    kind = _kind(settings.kind)
+    if kind.design and gains is None:
+        raise ControlError(f"controller.kind {settings.kind!r} needs the design's gains")
+    return _BUILDERS[kind.family](settings, gains, robot, reference, float(period), float(u_max))
 
-    cc = cfg.controller
-    kind = cc.kind
-    robot = Robot(cfg.robot) if robot is None else robot
-    reference = Reference(cfg.trajectory) if reference is None else reference
-    Ts = cfg.loop.period
-    u_max = cfg.robot.u_max
-    est = Estimator(gains.H, gains.G, C_POS, form=cc.estimator_form,
-                    innovation_limit=cc.divergence_innovation, limit_cycles=cc.divergence_cycles)
-    if kind in ("ha", "h2", "hinf"):
-        return ReferenceLawController(kind, robot, reference, Ts, est, u_max,
-                                      ReferenceLaw(gains.K_x, gains.K_r))
+
+def _estimator(cc: ControllerConfig, gains: Gains) -> Estimator:
+    return Estimator(gains.H, gains.G, C_POS, form=cc.estimator_form)
+
+
+def _computed_torque(cc: ControllerConfig, gains: Gains | None, robot: Robot, reference: Reference,
+                     Ts: float, u_max: float) -> Controller:
+    from rtctrl.control.computed_torque import ComputedTorqueController
+
+    return ComputedTorqueController(robot, reference, Ts, u_max=u_max)
+
+
+def _reference_law(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
+                   Ts: float, u_max: float) -> Controller:
+    return ReferenceLawController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max,
+                                  ReferenceLaw(gains.K_x, gains.K_r))
+
+
+def _mpc(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
+         Ts: float, u_max: float) -> Controller:
     limiter = TorqueLimiter(u_max, cc.torque_limit, cc.box_max_iter)
-    if kind == "mpc_ha_reference":
-        pb = MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, cc.q_du, gains.K_x, gains.K_r,
-                        solver=cc.solver)
-        return MpcController(kind, robot, reference, Ts, est, u_max, pb, limiter)
-    q_yr, q_u = (cc.tuned.q_yr, cc.tuned.q_u) if kind == "mpc_tuned" else (cc.q_yr, cc.q_u)
-    pb = MpcProblem(C_POS, 4, cc.horizon, q_yr, q_u, solver=cc.solver)
-    if kind in ("mpc", "mpc_tuned"):
-        return MpcController(kind, robot, reference, Ts, est, u_max, pb, limiter)
+    if cc.kind == "mpc_ha_reference":
+        pb = MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, cc.q_du, gains.K_x, gains.K_r, solver=cc.solver)
+    else:
+        q_yr, q_u = (cc.tuned.q_yr, cc.tuned.q_u) if cc.kind == "mpc_tuned" else (cc.q_yr, cc.q_u)
+        pb = MpcProblem(C_POS, 4, cc.horizon, q_yr, q_u, solver=cc.solver)
+    return MpcController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max, pb, limiter)
+
+
+def _attenuation(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
+                 Ts: float, u_max: float) -> Controller:
     if gains.attenuation is None:
         raise ControlError("mpc_ha_attenuation needs the output-feedback controller (A_c, B_c, C_c, D_c)")
-    return MpcAttenuationController(kind, robot, reference, Ts, est, u_max, pb, limiter,
+    limiter = TorqueLimiter(u_max, cc.torque_limit, cc.box_max_iter)
+    pb = MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, solver=cc.solver)
+    return MpcAttenuationController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max, pb, limiter,
                                     AttenuationController(*gains.attenuation))
+
+
+#: family of :data:`KINDS` -> builder
+_BUILDERS: dict[str, Callable[..., Controller]] = {
+    "computed_torque": _computed_torque,
+    "reference_law": _reference_law,
+    "mpc": _mpc,
+    "attenuation": _attenuation,
+}

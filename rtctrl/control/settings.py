@@ -7,13 +7,32 @@ config holds their diagonals per step (the same for every step of the horizon).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from rtctrl.schema import setting
 from rtctrl.errors import ConfigError
 
-#: every value of ``controller.kind`` (computed_torque is implemented by MODEL).
-KINDS = ("mpc_ha_reference", "mpc_ha_attenuation", "mpc", "mpc_tuned", "ha", "h2", "hinf",
-         "computed_torque")
+
+class Kind(NamedTuple):
+    """One controller kind: how the factory builds it and whether it needs the offline design."""
+
+    family: str       # the builder in rtctrl.control.factory: mpc, reference_law, attenuation, computed_torque
+    design: bool      # needs the robot design (gains of rtctrl.aniso)
+    doc: str
+
+
+#: The one table of controller kinds: the config's choices, the factory's dispatch and
+#: whether a design is needed all derive from it.
+KINDS: dict[str, Kind] = {
+    "mpc_ha_reference": Kind("mpc", True, "modified MPC with reference H_a control (paper eqs. 31-41, proposed)"),
+    "mpc_ha_attenuation": Kind("attenuation", True, "MPC + H_a output-feedback attenuation (eq. 30)"),
+    "mpc": Kind("mpc", True, "conventional MPC (eqs. 23-29)"),
+    "mpc_tuned": Kind("mpc", True, "conventional MPC with tuned weights (Fig. 4)"),
+    "ha": Kind("reference_law", True, "H_a reference law u = K_x x + K_r r"),
+    "h2": Kind("reference_law", True, "H2 reference law (a = 0)"),
+    "hinf": Kind("reference_law", True, "H-infinity reference law (a -> inf)"),
+    "computed_torque": Kind("computed_torque", False, "computed torque with minimum-norm distribution"),
+}
 
 
 @dataclass(frozen=True)
@@ -37,10 +56,8 @@ class ControllerConfig:
     """Online control law: which one, its horizon, weights, estimator and torque limiting."""
 
     kind: str = setting(
-        "mpc_ha_reference", choices=KINDS,
-        doc="control law: mpc_ha_reference (paper eqs. 31-41, proposed), mpc_ha_attenuation "
-            "(eq. 30, MPC + H_a output feedback), mpc (eqs. 23-29), mpc_tuned (Fig. 4), "
-            "ha / h2 / hinf (reference laws u = K_x x + K_r r), computed_torque")
+        "mpc_ha_reference", choices=tuple(KINDS),
+        doc="control law: " + "; ".join(f"{name} = {k.doc}" for name, k in KINDS.items()))
     horizon: int = setting(
         20, unit="samples", ge=1, le=200,
         doc="MPC prediction horizon N (preview N*Ts; 20 at 2 ms = 40 ms)")
@@ -85,13 +102,6 @@ class ControllerConfig:
     box_max_iter: int = setting(
         8, unit="iterations", ge=1, le=100,
         doc="iteration budget of the box-constrained solve per cycle")
-    divergence_innovation: float = setting(
-        0.005, unit="m", gt=0.0,
-        doc="estimator divergence: innovation |y - C x_hat| above this for "
-            "divergence_cycles consecutive cycles (or any non-finite value)")
-    divergence_cycles: int = setting(
-        25, unit="cycles", ge=1,
-        doc="consecutive cycles with a too-large innovation that declare the estimator diverged")
     tuned: TunedMpcConfig = setting(TunedMpcConfig(), doc="weights of the tuned MPC")
 
     def validate(self) -> None:

@@ -18,7 +18,7 @@ import numpy as np
 
 from rtctrl.control.mpc import MpcProblem, box_qp
 from rtctrl.errors import ControlError
-from rtctrl.loop.record import SolverStatus
+from rtctrl.record import SolverStatus
 
 STRATEGIES = ("box", "saturate")
 

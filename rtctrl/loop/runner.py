@@ -2,7 +2,7 @@
 
 :func:`run` executes, on absolute deadlines t0 + k*T of the given clock,
 strictly ``drives.read() -> controller.update() -> drives.write()`` per
-cycle, fills one preallocated :data:`~rtctrl.loop.record.CYCLE_DTYPE` record,
+cycle, fills one preallocated :data:`~rtctrl.record.CYCLE_DTYPE` record,
 hands it to every sink, updates the live :class:`~rtctrl.loop.stats.DeadlineStats`
 and asks the :class:`~rtctrl.loop.supervisor.Supervisor` whether to stop.
 With a :class:`~rtctrl.loop.clock.SimulatedClock` nothing sleeps, so the
@@ -30,7 +30,7 @@ the drives every cycle (controller update and write only while they are
 ACTIVE; ``u`` = 0 in the other records, whose y / xhat / r keep the last
 controlled cycle's values) until ``stop`` or a signal. It starts as without
 the plane: drives enabled, trajectory running. The verbs
-(:func:`rtctrl.telemetry.commands.refusal` says when each is allowed):
+(:func:`rtctrl.command_rules.refusal` says when each is allowed):
 
 ``disable``           ``drives.deactivate()``; the trajectory clock stops.
 ``enable``            ``controller.reset(angles)`` (estimate at rest at the measured
@@ -40,7 +40,7 @@ the plane: drives enabled, trajectory running. The verbs
                       the frozen sample still carries the motion's velocity /
                       preview, so the hold sits off that point (computed torque by
                       (kd v_d + a_d) / kp).
-``start_trajectory``  only with the tool within :data:`START_TOLERANCE` of the
+``start_trajectory``  only with the tool within :data:`~rtctrl.command_rules.START_TOLERANCE` of the
                       trajectory's start (there is no move to the start): the clock
                       restarts from 0, the trajectory runs to its end, then holds.
 ``fault_reset``       after a trip (quick stop as always, event recorded, the loop
@@ -52,6 +52,9 @@ the plane: drives enabled, trajectory running. The verbs
 state (not RT): that cycle is late.
 
 No exception from read / update / write escapes :func:`run`.
+
+The loop knows its parts only through the protocols of :mod:`rtctrl.protocols`; the
+composition root (:mod:`rtctrl.assembly`) builds them and the run's length.
 """
 from __future__ import annotations
 
@@ -59,19 +62,20 @@ import dataclasses
 import math
 import traceback
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from drivers.base import DriveState
-from rtctrl.errors import DriveStateError, EstimatorDivergedError
-from rtctrl.loop.clock import SimulatedClock
-from rtctrl.loop.record import SAFETY, SafetyCode, new_records
+from rtctrl.command_rules import START_TOLERANCE, refusal
+from rtctrl.errors import DriveStateError
 from rtctrl.loop.scheduler import Deadlines, RealtimeSession
-from rtctrl.loop.settings import run_length
-from rtctrl.loop.sinks import ArraySink, RecordSink
+from rtctrl.loop.settings import LoopConfig
+from rtctrl.loop.sinks import ArraySink
 from rtctrl.loop.stats import DeadlineStats
 from rtctrl.loop.supervisor import Supervisor
+from rtctrl.protocols import Clock, CommandSource, Controller, DriveSet, RecordSink
+from rtctrl.record import SAFETY, SafetyCode, new_records
 
 #: Exact-percentile buffer of the live statistics (cycles); beyond it the
 #: live percentiles come from the histogram (24 bytes per cycle).
@@ -80,10 +84,6 @@ _KEEP_MAX = 2_000_000
 _WARM_UP = 3
 #: Extra periods after the stop during which the final drive states are read.
 _SETTLE_CYCLES = 5
-#: m, largest distance of the measured tool position (FK of the drive angles) from the
-#: trajectory's start at which ``start_trajectory`` is accepted: the reference restarts there
-#: at rest, so this is the largest step the controller sees.
-START_TOLERANCE = 0.005
 
 
 class StopRequest:
@@ -140,85 +140,133 @@ class RunResult:
         return out
 
 
-def run_cycles(cfg: Any, duration: float | None = None) -> int:
-    """Number of cycles of a run: :func:`run_length` / ``loop.period``, at least 1."""
-    return max(1, int(round(run_length(cfg, duration) / cfg.loop.period)))
+def run(settings: LoopConfig, n_cycles: int, *, clock: Clock, drives: DriveSet, controller: Controller,
+        sinks: Sequence[RecordSink] = (), progress: Callable[[int, int], None] | None = None,
+        stop: StopRequest | None = None, commands: CommandPlane | None = None) -> RunResult:
+    """Run the loop for ``n_cycles`` cycles (the trajectory / duration), until a stop, or a
+    safety trip (with ``commands``: until a stop; see the module docstring).
 
+    ``settings`` the ``loop`` section (period, overrun policy, safety limits, statistics,
+    real-time measures); ``clock`` a MonotonicClock or SimulatedClock; ``drives`` a drive
+    set (configured and activated here when needed); ``controller`` an online law;
+    ``sinks`` receive every record and every event; ``progress(k, n)`` is called about
+    once per second of loop time (outside the timed part of a cycle); ``stop`` is polled
+    each cycle; ``commands`` (optional) is the command plane: its mailbox is polled once
+    per cycle.
 
-def run(cfg: Any, *, clock: Any, drives: Any, controller: Any, sinks: Sequence[RecordSink] = (),
-        duration: float | None = None, progress: Callable[[int, int], None] | None = None,
-        stop: StopRequest | None = None, commands: Any = None) -> RunResult:
-    """Run the loop until the trajectory / ``duration`` ends, a stop, or a safety trip
-    (with ``commands``: until a stop; see the module docstring).
-
-    ``cfg`` the whole :class:`rtctrl.config.Config` (uses ``cfg.loop`` and, when
-    no duration is given, ``cfg.trajectory``); ``clock`` a MonotonicClock or
-    SimulatedClock; ``drives`` a ``drivers.base.DriveSet`` (configured and
-    activated here when needed); ``controller`` a ``rtctrl.control.base.Controller``;
-    ``sinks`` receive every record and every event; ``duration`` s overrides
-    ``loop.duration``; ``progress(k, n)`` is called about once per second of
-    loop time (outside the timed part of a cycle); ``stop`` is polled each
-    cycle; ``commands`` (optional, the sidecar) offers ``poll_command()`` /
-    ``reply(cmd, ok, text)``, polled once per cycle (see :class:`_CommandPlane`).
-
-    Errors while configuring / activating the drives or warming the
-    controller up (before the first cycle) propagate, the drives
-    quick-stopped (the daemon reports them as fatal); from the first cycle on,
-    nothing escapes.
-
-    The cycle is one function on purpose: local variables are the fastest
-    names in CPython, and the hot path is the whole reason for this module.
+    Errors while configuring / activating the drives or warming the controller up
+    (before the first cycle) propagate, the drives quick-stopped (the daemon reports
+    them as fatal); from the first cycle on, nothing escapes.
     """
-    lc = cfg.loop
-    period = lc.period
-    n_cycles = run_cycles(cfg, duration)
-    sinks = list(sinks)
     stop = stop or StopRequest()
+    plane = None if commands is None else _CommandPlane(commands, drives, stop, controller, clock)
+    return CycleLoop(settings, n_cycles, clock=clock, drives=drives, controller=controller, sinks=sinks,
+                     progress=progress, stop=stop, plane=plane).run()
 
-    _bring_up(drives)
-    fb = drives.read()
-    theta0 = np.array(fb.angle, dtype=float)
-    # warm-up: the first calls of a law are slow (lazy numpy / BLAS paths, caches); the
-    # estimate is then reset, so the maths of the run does not see them
-    try:
-        controller.reset(theta0, clock.now())
-        scratch = new_records(1)[0]
-        for _ in range(_WARM_UP):
-            controller.update(0, fb, scratch)
-        controller.reset(theta0, clock.now())
-    except BaseException:
-        _safe(drives.quick_stop, drives)        # never leave enabled drives behind
-        raise
 
-    buf = new_records(1)
-    rec = buf[0]                                # the one reused record (a view into buf)
-    # per-field views of buf, made once: an item store into them is ~10x cheaper than rec[name] = x
-    (f_cycle, f_deadline, f_wake, f_late, f_read, f_comp, f_write, f_total, f_missed, f_skipped,
-     f_state, f_safety) = (buf[name] for name in ("cycle", "t_deadline", "t_wake", "lateness", "d_read",
-                                                  "d_compute", "d_write", "d_total", "missed", "skipped",
-                                                  "drive_state", "safety"))
-    f_theta, f_status, f_u = buf["theta"][0], buf["drive_status"][0], buf["u"][0]
-    f_y, f_r = buf["y"][0], buf["r"][0]
-    stats = DeadlineStats(lc.hist_bin, lc.hist_max, keep=min(n_cycles, _KEEP_MAX))
-    sup = Supervisor(lc, drives)
-    dl = Deadlines(period, lc.overrun)
-    plane = None if commands is None else _CommandPlane(cfg, commands, drives, stop, sup, controller, clock)
-    k_traj = 0                                  # trajectory clock (cycles)
-    running = True                              # the trajectory clock advances
-    progress_every = max(1, int(round(1.0 / period)))
-    now = clock.now
-    sq_sum = 0.0
-    err_max = 0.0
-    reason = "completed"
-    skipped = 0
-    executed = 0
-    tracked = 0
-    warned = False
+@dataclass(frozen=True)
+class CommandPlane:
+    """What the loop needs to serve the command plane: the ``mailbox`` (the sidecar) and
+    ``start_distance(theta)``, the tool's distance (m) from the trajectory's start at the
+    drive angles ``theta`` (4,) rad, which gates ``start_trajectory``."""
 
-    with RealtimeSession(lc) as session:
-        for sink in sinks:
-            sink.push_event(now(), "realtime", "real-time measures applied", session.facts)
-        dl.start(now() + period)
+    mailbox: CommandSource
+    start_distance: Callable[[np.ndarray], float]
+
+
+class CycleLoop:
+    """The cycle state of one run, and :meth:`run`, which executes it.
+
+    Everything a cycle touches is made here, once: the preallocated record and its
+    per-field views, the statistics, the supervisor, the deadlines. The cycles
+    themselves are one flat method, :meth:`_cycles`, on local variables (the fastest
+    names in CPython): the hot path is the whole reason for this class.
+    """
+
+    def __init__(self, settings: LoopConfig, n_cycles: int, *, clock: Clock, drives: DriveSet,
+                 controller: Controller, sinks: Sequence[RecordSink], progress: Callable[[int, int], None] | None,
+                 stop: StopRequest, plane: _CommandPlane | None) -> None:
+        self.settings = settings
+        self.period = settings.period
+        self.n_cycles = max(1, int(n_cycles))
+        self.clock, self.drives, self.controller = clock, drives, controller
+        self.sinks = list(sinks)
+        self.progress, self.stop, self.plane = progress, stop, plane
+        self.buf = new_records(1)
+        self.stats = DeadlineStats(settings.hist_bin, settings.hist_max, keep=min(self.n_cycles, _KEEP_MAX))
+        self.sup = Supervisor(settings, drives)
+        if plane is not None:
+            plane.sup = self.sup
+        self.deadlines = Deadlines(self.period, settings.overrun)
+        # what the cycles leave behind
+        self.reason = "completed"
+        self.executed = 0
+        self.tracked = 0
+        self.sq_sum = 0.0
+        self.err_max = 0.0
+
+    def run(self) -> RunResult:
+        """Bring the drives up, warm the controller up, run the cycles, stop the drives. Not RT
+        (but :meth:`_cycles` is)."""
+        drives, clock, sinks = self.drives, self.clock, self.sinks
+        _bring_up(drives)
+        fb = drives.read()
+        self._warm_up(fb)
+        with RealtimeSession(self.settings) as session:
+            for sink in sinks:
+                sink.push_event(clock.now(), "realtime", "real-time measures applied", session.facts)
+            self.deadlines.start(clock.now() + self.period)
+            try:
+                self._cycles(fb)
+            except BaseException:                  # KeyboardInterrupt, SystemExit: stop, then let it go
+                _safe(drives.quick_stop, drives)
+                raise
+            self._stop_drives()
+            final = _settle(drives, clock, self.period)
+            self.sup.check_events(sinks)           # the stop's own drive events, recorded too
+        return self._result(session.facts, final)
+
+    def _warm_up(self, fb: Any) -> None:
+        """The first calls of a law are slow (lazy numpy / BLAS paths, caches); the estimate is
+        reset after them, so the maths of the run does not see them."""
+        controller, clock = self.controller, self.clock
+        theta0 = np.array(fb.angle, dtype=float)
+        try:
+            controller.reset(theta0, clock.now())
+            scratch = new_records(1)[0]
+            for _ in range(_WARM_UP):
+                controller.update(0, fb, scratch)
+            controller.reset(theta0, clock.now())
+        except BaseException:
+            _safe(self.drives.quick_stop, self.drives)   # never leave enabled drives behind
+            raise
+
+    def _cycles(self, fb: Any) -> None:
+        """Every cycle of the run: read -> update -> write, record, statistics, safety. RT-safe."""
+        period, n_cycles = self.period, self.n_cycles
+        clock, drives, controller, sinks = self.clock, self.drives, self.controller, self.sinks
+        plane, stop, progress = self.plane, self.stop, self.progress
+        stats, sup, dl = self.stats, self.sup, self.deadlines
+        buf = self.buf
+        rec = buf[0]                                # the one reused record (a view into buf)
+        # per-field views of buf, made once: an item store into them is ~10x cheaper than rec[name] = x
+        (f_cycle, f_deadline, f_wake, f_late, f_read, f_comp, f_write, f_total, f_missed, f_skipped,
+         f_state, f_safety) = (buf[name] for name in ("cycle", "t_deadline", "t_wake", "lateness", "d_read",
+                                                      "d_compute", "d_write", "d_total", "missed", "skipped",
+                                                      "drive_state", "safety"))
+        f_theta, f_status, f_u = buf["theta"][0], buf["drive_status"][0], buf["u"][0]
+        f_y, f_r = buf["y"][0], buf["r"][0]
+        k_traj = 0                                  # trajectory clock (cycles)
+        running = True                              # the trajectory clock advances
+        progress_every = max(1, int(round(1.0 / period)))
+        now = clock.now
+        sq_sum = 0.0
+        err_max = 0.0
+        reason = "completed"
+        skipped = 0
+        executed = 0
+        tracked = 0
+        warned = False
         try:
             while True:
                 k = dl.k
@@ -255,17 +303,13 @@ def run(cfg: Any, *, clock: Any, drives: Any, controller: Any, sinks: Sequence[R
                             drives.write(u)
                             wrote = True
                         t_done = now()
-                        if sup.divergence_warnings == 1 and not warned:   # on_estimator_divergence: warn
+                        if sup.divergence_warnings == 1 and not warned:   # loop.on_divergence: warn
                             warned = True
                             for sink in sinks:
                                 sink.push_event(t_done, "estimator", "estimate implausible; continuing (warn)",
-                                                {"cycle": k, "limit_m": lc.estimator_limit})
+                                                {"cycle": k, "limit_m": sup.divergence_limit})
                     else:
                         t_write = t_done = now()
-                except EstimatorDivergedError as exc:  # the controller's own divergence detector
-                    code = SafetyCode.ESTIMATOR_DIVERGED
-                    text = f"estimator diverged in cycle {k}: {exc}"
-                    t_write = t_done = now()
                 except Exception as exc:  # noqa: BLE001 - nothing escapes the loop
                     code = SafetyCode.EXCEPTION
                     text = f"{type(exc).__name__} in cycle {k}: {exc}"
@@ -323,42 +367,47 @@ def run(cfg: Any, *, clock: Any, drives: Any, controller: Any, sinks: Sequence[R
                     k_traj += dl.k - k
                 if progress is not None and executed % progress_every == 0:
                     progress(k, n_cycles)
-        except BaseException:                      # KeyboardInterrupt, SystemExit: stop, then let it go
-            _safe(drives.quick_stop, drives)
-            raise
-        if reason == "completed":
+        finally:
+            self.reason, self.executed, self.tracked = reason, executed, tracked
+            self.sq_sum, self.err_max = sq_sum, err_max
+
+    def _stop_drives(self) -> None:
+        """The stop action of how the cycles ended (see the module docstring)."""
+        drives = self.drives
+        if self.reason == "completed":
             _safe(drives.deactivate, drives)
-        elif reason == "stopped":
+        elif self.reason == "stopped":
             _safe(drives.quick_stop, drives)
-            for sink in sinks:
-                sink.push_event(now(), "stop", stop.reason or "stop requested", {"cycle": dl.k})
-        if sup.tripped:
-            reason = "safety"                      # the command plane's run ended with the trip not reset
-        final = _settle(drives, clock, period)
-        sup.check_events(sinks)                    # the stop's own drive events, recorded too
+            for sink in self.sinks:
+                sink.push_event(self.clock.now(), "stop", self.stop.reason or "stop requested",
+                                {"cycle": self.deadlines.k})
+        if self.sup.tripped:
+            self.reason = "safety"                 # the command plane's run ended with the trip not reset
 
-    array = next((s for s in sinks if isinstance(s, ArraySink)), None)
-    log = next((s for s in sinks if hasattr(s, "events")), None)
-    return RunResult(
-        reason=reason,
-        safety=int(sup.code),
-        safety_text=sup.describe(),
-        safety_cycle=sup.cycle,
-        cycles=executed,
-        last_cycle=dl.k,
-        stats=stats.summary(),
-        tracking_rms=math.sqrt(sq_sum / tracked) if tracked else 0.0,
-        tracking_max=math.sqrt(err_max),
-        realtime=session.facts,
-        final=final,
-        dropped=sum(int(getattr(s, "dropped", 0)) for s in sinks),
-        divergence_warnings=sup.divergence_warnings,
-        records=array.records if array is not None else None,
-        events=list(log.events) if log is not None else [],
-    )
+    def _result(self, realtime: dict[str, Any], final: dict[str, Any]) -> RunResult:
+        sinks, sup = self.sinks, self.sup
+        array = next((s for s in sinks if isinstance(s, ArraySink)), None)
+        log = next((s for s in sinks if hasattr(s, "events")), None)
+        return RunResult(
+            reason=self.reason,
+            safety=int(sup.code),
+            safety_text=sup.describe(),
+            safety_cycle=sup.cycle,
+            cycles=self.executed,
+            last_cycle=self.deadlines.k,
+            stats=self.stats.summary(),
+            tracking_rms=math.sqrt(self.sq_sum / self.tracked) if self.tracked else 0.0,
+            tracking_max=math.sqrt(self.err_max),
+            realtime=realtime,
+            final=final,
+            dropped=sum(int(getattr(s, "dropped", 0)) for s in sinks),
+            divergence_warnings=sup.divergence_warnings,
+            records=array.records if array is not None else None,
+            events=list(getattr(log, "events", ())) if log is not None else [],
+        )
 
 
-def _bring_up(drives: Any) -> None:
+def _bring_up(drives: DriveSet) -> None:
     if drives.state == DriveState.UNCONFIGURED:
         drives.configure()
     if drives.state == DriveState.INACTIVE:
@@ -367,7 +416,7 @@ def _bring_up(drives: Any) -> None:
         raise DriveStateError(f"drives are {drives.state.name}, cannot start the loop")
 
 
-def _safe(action: Callable[[], None], drives: Any) -> None:
+def _safe(action: Callable[[], None], drives: DriveSet) -> None:
     """Run a stop action; on failure fall back to quick_stop (a stop path must not raise)."""
     try:
         action()
@@ -378,7 +427,7 @@ def _safe(action: Callable[[], None], drives: Any) -> None:
             pass
 
 
-def _settle(drives: Any, clock: Any, period: float) -> dict[str, Any]:
+def _settle(drives: DriveSet, clock: Clock, period: float) -> dict[str, Any]:
     """Read the drives for a few periods after the stop; their last report is the final state."""
     fb = None
     t = clock.now()
@@ -400,20 +449,16 @@ def _settle(drives: Any, clock: Any, period: float) -> dict[str, Any]:
 class _CommandPlane:
     """The loop's side of the command plane: the state rules and the effects of the verbs.
 
-    Built once before the first cycle (FK model and trajectory start, not RT);
-    :meth:`serve` runs once per cycle.
+    Built once before the first cycle, not RT; :meth:`serve` runs once per cycle.
+    ``sup`` is set by the :class:`CycleLoop` that serves the plane.
     """
 
-    def __init__(self, cfg: Any, commands: Any, drives: Any, stop: StopRequest, sup: Supervisor,
-                 controller: Any, clock: Any) -> None:
-        from rtctrl.model import Robot
-        from rtctrl.model.trajectory import Reference
-        from rtctrl.telemetry.commands import refusal
+    sup: Supervisor
 
-        self.commands, self.drives, self.stop, self.sup = commands, drives, stop, sup
-        self.controller, self.clock, self.refusal = controller, clock, refusal
-        self.robot = Robot(cfg.robot)
-        self.p0 = Reference(cfg.trajectory).p0
+    def __init__(self, plane: CommandPlane, drives: DriveSet, stop: StopRequest, controller: Controller,
+                 clock: Clock) -> None:
+        self.commands, self.start_distance = plane.mailbox, plane.start_distance
+        self.drives, self.stop, self.controller, self.clock = drives, stop, controller, clock
 
     def serve(self, fb: Any, k_traj: int, running: bool) -> tuple[int, bool]:
         """Carry out the mailbox's next command, if any, on the last feedback ``fb``; returns the
@@ -425,9 +470,9 @@ class _CommandPlane:
         if cmd is None:
             return k_traj, running
         drives, verb = self.drives, cmd.verb
-        why = self.refusal(verb, drives.state.name, running, self.sup.tripped)
+        why = refusal(verb, drives.state.name, running, self.sup.tripped)
         if why is None and verb == "start_trajectory":
-            dist = float(np.hypot(*(self.robot.fk(fb.angle) - self.p0)))
+            dist = float(self.start_distance(fb.angle))
             if dist > START_TOLERANCE:
                 why = (f"start_trajectory refused: the tool is {dist * 1e3:.1f} mm from the trajectory's start "
                        f"(at most {START_TOLERANCE * 1e3:g} mm)")
@@ -460,40 +505,3 @@ class _CommandPlane:
             return k_traj, False
         self.commands.reply(cmd, True, text)
         return k_traj, running
-
-
-def simulate(cfg: Any, controller: Any = None, progress: Callable[[int, int], None] | None = None,
-             *, duration: float | None = None, sinks: Iterable[RecordSink] = (),
-             plant_hook: Callable[[Any], Any] | None = None) -> RunResult:
-    """Offline run on the simulated clock and the sim drive backend (same loop as the daemon).
-
-    Builds the configured controller when ``controller`` is None and the sim
-    drives regardless of ``cfg.drives.backend``; ``RunResult.records`` holds
-    every cycle (further ``sinks`` get them too). ``duration`` s overrides
-    ``loop.duration`` (the plant prepares its disturbance for it);
-    ``plant_hook(plant) -> plant`` may wrap or inspect the plant the drives
-    are built on (:func:`rtctrl.compare.runner.run_controller` observes the true
-    positions through it). The real-time measures of ``cfg.loop.realtime`` are not
-    applied offline.
-    """
-    from drivers import open_drives
-    from sim_hw.sim_drive import default_plant
-
-    sim_cfg = dataclasses.replace(
-        cfg,
-        drives=dataclasses.replace(cfg.drives, backend="sim", emulate="none"),
-        loop=dataclasses.replace(cfg.loop, realtime=type(cfg.loop.realtime)(),
-                                 duration=duration if duration is not None else cfg.loop.duration),
-    )
-    if controller is None:
-        from rtctrl.control.factory import build_controller
-
-        controller = build_controller(cfg)
-    array = ArraySink(run_cycles(sim_cfg))
-    factory = None if plant_hook is None else (lambda: plant_hook(default_plant(sim_cfg)))
-    drives = open_drives(sim_cfg, plant_factory=factory)
-    try:
-        return run(sim_cfg, clock=SimulatedClock(), drives=drives, controller=controller,
-                   sinks=[array, *sinks], progress=progress)
-    finally:
-        drives.shutdown()

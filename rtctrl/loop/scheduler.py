@@ -18,6 +18,7 @@ import math
 import os
 from typing import Any
 
+from rtctrl.errors import ConfigError
 from rtctrl.loop.settings import LoopConfig
 
 log = logging.getLogger("rtctrl.loop")
@@ -38,7 +39,7 @@ class Deadlines:
 
     def __init__(self, period: float, overrun: str) -> None:
         if overrun not in ("skip", "catch_up"):
-            raise ValueError(f"overrun must be skip or catch_up, got {overrun!r}")
+            raise ConfigError("loop.overrun", f"must be skip or catch_up, got {overrun!r}")
         self.period = float(period)
         self.skip = overrun == "skip"
         self.t0 = 0.0
@@ -78,8 +79,8 @@ class RealtimeSession:
     asked, what was applied and each refusal.
     """
 
-    def __init__(self, loop_cfg: LoopConfig) -> None:
-        self.cfg = loop_cfg
+    def __init__(self, settings: LoopConfig) -> None:
+        self.cfg = settings
         self.facts: dict[str, Any] = {"warnings": []}
         self._restore: list[Any] = []
 

@@ -2,10 +2,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 from rtctrl.schema import setting
 from rtctrl.errors import ConfigError
+
+
+#: s, longest run (loop.duration, --duration).
+MAX_DURATION = 7 * 86400.0
+#: Most bins of the lateness histogram (hist_max / hist_bin): it is preallocated.
+MAX_HIST_BINS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -40,14 +45,18 @@ class LoopConfig:
                                           doc="this many consecutive deadline misses -> safety stop", ge=1)
     stale_limit: int = setting(3, unit="cycles",
                                doc="a drive's feedback older than this many cycles -> safety stop", ge=1)
-    estimator_limit: float = setting(0.05, unit="m", doc="estimated position farther than this from the measured "
-                                     "one (or not finite) = estimator divergence", gt=0.0)
-    on_estimator_divergence: str = setting("stop", doc="stop = safety stop; warn = record one event and continue",
-                                           choices=("stop", "warn"))
+    divergence_limit: float = setting(0.005, unit="m", doc="estimator divergence: the estimated tool position "
+                                      "farther than this from the measured one for divergence_cycles consecutive "
+                                      "cycles (a non-finite estimate at once)", gt=0.0, le=1.0)
+    divergence_cycles: int = setting(25, unit="cycles", doc="consecutive cycles beyond divergence_limit that "
+                                     "declare the estimator diverged", ge=1)
+    on_divergence: str = setting("stop", doc="what a divergence does: stop = safety stop; warn = record one event, "
+                                 "count the diverged cycles and continue", choices=("stop", "warn"))
     gc: str = setting("disable", doc="garbage collector during the run: disable = collect, freeze and disable; "
                       "freeze = collect and freeze, automatic collection stays on; default = leave it alone",
                       choices=("disable", "freeze", "default"))
-    duration: float | None = setting(None, unit="s", doc="run length (null = until the trajectory ends)", gt=0.0)
+    duration: float | None = setting(None, unit="s", doc="run length (null = until the trajectory ends); at most "
+                                     "a week: a longer daemon run is a restart", gt=0.0, le=MAX_DURATION)
     hist_bin: float = setting(10e-6, unit="s", doc="bin width of the lateness histogram", gt=0.0)
     hist_max: float = setting(0.005, unit="s", doc="upper end of the lateness histogram (beyond: overflow count)",
                               gt=0.0)
@@ -58,15 +67,6 @@ class LoopConfig:
             raise ConfigError("spin", f"must be < period ({self.period:g} s), got {self.spin:g}")
         if self.hist_max < self.hist_bin:
             raise ConfigError("hist_max", f"must be >= hist_bin ({self.hist_bin:g} s), got {self.hist_max:g}")
-
-
-def run_length(cfg: Any, duration: float | None = None) -> float:
-    """Length of a run in s: ``duration`` when given, else ``cfg.loop.duration``, else the
-    end of the configured trajectory (``Reference(cfg.trajectory).t_end``)."""
-    if duration is not None:
-        return float(duration)
-    if cfg.loop.duration is not None:
-        return float(cfg.loop.duration)
-    from rtctrl.model.trajectory import Reference
-
-    return float(Reference(cfg.trajectory).t_end)
+        if self.hist_max / self.hist_bin > MAX_HIST_BINS:
+            raise ConfigError("hist_bin", f"hist_max / hist_bin = {self.hist_max / self.hist_bin:.3g} bins, more than "
+                              f"{MAX_HIST_BINS} (the histogram is preallocated)")

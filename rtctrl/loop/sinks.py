@@ -1,4 +1,5 @@
-"""Where the loop puts each cycle record: the :class:`RecordSink` protocol and :class:`ArraySink`.
+"""Where the loop puts each cycle record: :class:`ArraySink` and :class:`EventLog`
+(implementations of :class:`rtctrl.protocols.RecordSink`).
 
 A sink receives the loop's one reused record every cycle and must copy it
 (the loop overwrites it in the next cycle). The daemon's sink is the
@@ -8,31 +9,11 @@ and tests use :class:`ArraySink`.
 from __future__ import annotations
 
 from collections import deque
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 
-from rtctrl.loop.record import CYCLE_DTYPE
-
-
-@runtime_checkable
-class RecordSink(Protocol):
-    """Consumer of cycle records.
-
-    ``push`` is RT-safe: it copies the record, never blocks and never waits
-    for a consumer; when full it drops the record and counts it in
-    ``dropped``. ``push_event`` carries rare events (safety stops, drive
-    events, warnings): ``t`` s on the loop clock, ``kind`` a short word,
-    ``text`` one human line, ``data`` a small JSON-ready dict or None.
-    """
-
-    dropped: int
-
-    def push(self, rec: np.void) -> None: ...
-
-    def push_event(self, t: float, kind: str, text: str, data: dict | None = None) -> None: ...
-
-    def close(self) -> None: ...
+from rtctrl.record import CYCLE_DTYPE
 
 
 class EventLog:

@@ -3,7 +3,7 @@
 One summary code path serves every consumer: the loop's live statistics
 (:class:`DeadlineStats` fed one record per cycle, RT-safe), the recorder's
 statistics written at close, and a recomputation from recorded messages
-(:func:`deadline_stats` on an array of :data:`~rtctrl.loop.record.CYCLE_DTYPE`
+(:func:`deadline_stats` on an array of :data:`~rtctrl.record.CYCLE_DTYPE`
 records). Both produce the same dict:
 
 ``cycles``, ``misses``, ``skipped`` (deadlines skipped by the overrun policy),

@@ -6,9 +6,11 @@ Checks, in the order the cycle meets them:
   a fault-class one — fault, EMCY, heartbeat loss, TPDO timeout — names the
   most specific reason), then a drive's fault bit, the drive set in FAULT,
   feedback older than ``loop.stale_limit`` cycles, non-finite angles;
-* after ``controller.update()`` — a non-finite command, an estimator
-  divergence (estimated position farther than ``loop.estimator_limit`` from
-  the measured one, or not finite);
+* after ``controller.update()`` — a non-finite command, and the one
+  estimator-divergence rule: the estimated tool position farther than
+  ``loop.divergence_limit`` from the measured one for ``loop.divergence_cycles``
+  consecutive cycles, or a non-finite estimate at once; ``loop.on_divergence``
+  says whether that stops the robot or is counted and reported (``warn``);
 * after the cycle's timing — ``loop.max_consecutive_misses`` consecutive
   deadline misses.
 
@@ -28,8 +30,9 @@ from typing import Any
 import numpy as np
 
 from drivers.base import EV_EMCY, EV_FAULT, EV_HEARTBEAT, EV_TIMEOUT, DriveState
-from rtctrl.loop.record import SAFETY, SafetyCode
 from rtctrl.loop.settings import LoopConfig
+from rtctrl.protocols import DriveSet
+from rtctrl.record import SAFETY, SafetyCode
 
 #: Drive-event codes (``drives.events`` entries ``(t, code, text)``) that stop
 #: the robot, and the safety code each maps to. Other codes are forwarded to
@@ -47,16 +50,19 @@ class Supervisor:
 
     ``code`` / ``text`` / ``cycle`` describe the trip (``SafetyCode.OK``, "",
     -1 while none happened); ``quick_stop_error`` holds the text of an
-    exception raised by ``drives.quick_stop()`` itself, if any.
+    exception raised by ``drives.quick_stop()`` itself, if any;
+    ``divergence_warnings`` counts the diverged cycles under ``on_divergence: warn``.
     """
 
-    def __init__(self, loop_cfg: LoopConfig, drives: Any) -> None:
+    def __init__(self, settings: LoopConfig, drives: DriveSet) -> None:
         self.drives = drives
-        self.stale_limit = loop_cfg.stale_limit
-        self.max_misses = loop_cfg.max_consecutive_misses
-        self.estimator_limit = loop_cfg.estimator_limit
-        self.divergence_stops = loop_cfg.on_estimator_divergence == "stop"
+        self.stale_limit = settings.stale_limit
+        self.max_misses = settings.max_consecutive_misses
+        self.divergence_limit = settings.divergence_limit
+        self.divergence_cycles = settings.divergence_cycles
+        self.divergence_stops = settings.on_divergence == "stop"
         self.divergence_warnings = 0
+        self._beyond = 0                  # consecutive cycles beyond divergence_limit
         self.code = SafetyCode.OK
         self.text = ""
         self.cycle = -1
@@ -95,17 +101,26 @@ class Supervisor:
         return found
 
     def check_update(self, rec: np.void, u: np.ndarray) -> tuple[SafetyCode, str]:
-        """Finite command and a plausible estimate (``rec`` fields y, xhat). RT-safe when nothing is wrong."""
-        if not np.isfinite(u).all():
-            return SafetyCode.NONFINITE, "torque command not finite"
+        """A plausible estimate (``rec`` fields y, xhat: the divergence rule) and a finite command.
+
+        RT-safe when nothing is wrong.
+        """
         xhat = rec["xhat"]
         y = rec["y"]
         dist = math.hypot(xhat[0] - y[0], xhat[1] - y[1])
-        if not (dist <= self.estimator_limit and np.isfinite(xhat).all()):
-            if self.divergence_stops:
-                return (SafetyCode.ESTIMATOR_DIVERGED,
-                        f"estimator diverged: |p_hat - y| = {dist:.3g} m > {self.estimator_limit:g} m")
-            self.divergence_warnings += 1
+        finite = math.isfinite(dist) and bool(np.isfinite(xhat).all())
+        if finite and dist <= self.divergence_limit:
+            self._beyond = 0
+        else:
+            self._beyond += 1
+            if not finite or self._beyond >= self.divergence_cycles:
+                if self.divergence_stops:
+                    why = ("estimate not finite" if not finite else
+                           f"|p_hat - y| = {dist:.3g} m > {self.divergence_limit:g} m for {self._beyond} cycles")
+                    return SafetyCode.ESTIMATOR_DIVERGED, f"estimator diverged: {why}"
+                self.divergence_warnings += 1
+        if not np.isfinite(u).all():
+            return SafetyCode.NONFINITE, "torque command not finite"
         return SafetyCode.OK, ""
 
     def check_misses(self, consecutive: int) -> tuple[SafetyCode, str]:
@@ -136,6 +151,7 @@ class Supervisor:
         self.text = ""
         self.cycle = -1
         self.quick_stop_error = ""
+        self._beyond = 0
 
     def describe(self) -> str:
         """One line: '<name> at cycle k: <text>'."""

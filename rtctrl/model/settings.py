@@ -25,10 +25,10 @@ class TrajectoryConfig:
 
     kind: str = setting("sine_s", unit="", doc="reference shape: sine_s (smooth) or arcs_s (two 270 deg arcs)",
                         choices=TRAJECTORY_KINDS)
-    t_start: float = setting(1.0, unit="s", doc="motion start time (robot at rest before)", ge=0)
-    duration: float = setting(5.0, unit="s", doc="motion duration T of the time law", gt=0)
-    t_end: float = setting(7.0, unit="s", doc="end of the simulated run (robot at rest after t_start + duration)",
-                           gt=0)
+    t_start: float = setting(1.0, unit="s", doc="motion start time (robot at rest before)", ge=0, le=3600)
+    duration: float = setting(5.0, unit="s", doc="motion duration T of the time law", gt=0, le=3600)
+    t_end: float = setting(7.0, unit="s", doc="end of the trajectory (robot at rest after t_start + duration); "
+                           "the controllers tabulate the reference up to it", gt=0, le=3600)
     amp_x: float = setting(0.05, unit="m", doc="sine_s: lateral amplitude A_x", ge=0)
     amp_y: float = setting(0.08, unit="m", doc="sine_s: half height B_y (runs from +B_y to -B_y)", gt=0)
     radius: float = setting(0.04, unit="m", doc="arcs_s: arc radius rho", gt=0)

@@ -1,6 +1,6 @@
 """The one mapping between a cycle record and its JSON message.
 
-:func:`encode_cycle` turns a :data:`~rtctrl.loop.record.CYCLE_DTYPE` record
+:func:`encode_cycle` turns a :data:`~rtctrl.record.CYCLE_DTYPE` record
 into the JSON bytes written to MCAP and published over zenoh; it is built once
 from the dtype: the record is reinterpreted through a flat dtype (every
 sub-array element its own scalar field, same offsets) so one ``item()`` call
@@ -21,7 +21,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from rtctrl.errors import RecordingError
-from rtctrl.loop.record import CYCLE_DTYPE
+from rtctrl.record import CYCLE_DTYPE
 
 _CONVERSIONS = {"f": "%r", "i": "%d", "u": "%d", "b": "%s"}
 
@@ -31,7 +31,7 @@ def _build(dtype: np.dtype) -> tuple[np.dtype, str, tuple[int, ...], dict[str, i
     index: dict[str, int] = {}
     for name in dtype.names:
         if "nan" in name or "inf" in name:  # would collide with the non-finite rewrite below
-            raise TypeError(f"record field name {name!r} contains 'nan' or 'inf'")
+            raise RecordingError(f"record field name {name!r} contains 'nan' or 'inf'")
         ft, off = dtype.fields[name][:2]
         base = ft.base
         conv = _CONVERSIONS[base.kind]

@@ -40,6 +40,11 @@ _RECORD_HEADER = struct.Struct("<BQ")
 _KNOWN_OPCODES = {int(op) for op in Opcode}
 
 
+class _CorruptRecord(RecordingError):
+    """A record whose framing is intact but whose content is unusable: the scan skips it (a chunk) or
+    stops there, like a record that fails to parse; it never leaves :func:`recover`."""
+
+
 @dataclass
 class RecoveryReport:
     """What :func:`recover` kept.
@@ -128,7 +133,7 @@ class _Rewriter:
         messages = [r for r in records if isinstance(r, Message)]
         for m in messages:
             if m.channel_id not in self.channel_ids:
-                raise ValueError(f"message on unknown channel {m.channel_id}")
+                raise _CorruptRecord(f"message on unknown channel {m.channel_id}")
         cycles = [json.loads(m.data) for m in messages if self.channels[m.channel_id].topic == CYCLE_TOPIC]
         arr = records_from_json(cycles)  # decoded before anything is written: a bad chunk is dropped whole
         for m in messages:
@@ -158,7 +163,7 @@ def _parse(opcode: int, body: bytes) -> Any:
     if opcode == Opcode.CHUNK:
         chunk = Chunk.read(stream)
         if len(chunk.data) != len(body) - (8 + 8 + 8 + 4 + 4 + len(chunk.compression) + 8):
-            raise ValueError("chunk data length does not match its record length")
+            raise _CorruptRecord("chunk data length does not match its record length")
         return breakup_chunk(chunk, validate_crc=True)
     return None  # indexes, statistics, attachments, ...: not needed, rebuilt by the writer
 
@@ -234,9 +239,9 @@ def _scan(f: io.BufferedReader, src: Path, dst: Path, out_file: io.BufferedWrite
             elif isinstance(record, list):
                 rw.messages_of(record)
                 report.chunks += 1
-        except RecordingError:
-            raise
         except Exception as exc:  # a record that does not parse (bad CRC, bad compression, bad fields)
+            if isinstance(exc, RecordingError) and not isinstance(exc, _CorruptRecord):
+                raise  # not MCAP at all, or a cycle message that does not decode
             if opcode == Opcode.CHUNK:  # its framing is intact: drop this chunk, read on
                 report.skipped_chunks.append(f"byte {pos}: {exc}")
             else:

@@ -4,7 +4,7 @@ Foxglove and the ``mcap`` tools read a JSON channel through its schema
 (schema encoding ``jsonschema``, message encoding ``json``):
 
 * ``/rtctrl/cycle``  one message per control cycle, generated from
-  :data:`rtctrl.loop.record.CYCLE_DTYPE` (one property per record field,
+  :data:`rtctrl.record.CYCLE_DTYPE` (one property per record field,
   sub-arrays as fixed-length arrays). Non-finite floats are written as
   ``null`` (JSON has no NaN), so every float property admits ``null``.
 * ``/rtctrl/events`` faults, state changes, warnings: ``{t, kind, text, data}``.
@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from rtctrl.loop.record import CYCLE_DTYPE, SAFETY, SOLVER_STATUS
+from rtctrl.record import CYCLE_DTYPE, SAFETY, SOLVER_STATUS
 
 CYCLE_TOPIC = "/rtctrl/cycle"
 EVENTS_TOPIC = "/rtctrl/events"

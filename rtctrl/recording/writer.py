@@ -113,21 +113,22 @@ def recording_path(settings: RecordingConfig, record: str | Path | None = None,
 class Recorder:
     """Writes one run to an MCAP file (see the module docstring for the layout).
 
-    ``config``: the resolved configuration as a plain dict (``Config.to_dict()``);
+    ``config_doc``: the resolved configuration as a plain dict (``Config.to_dict()``);
     ``design``: gains, gamma, a (arrays allowed) or None; ``host``: defaults to
     :func:`~rtctrl.recording.host.host_info` of this process; ``run_info``:
     anything the caller wants kept (command line, controller kind, ...);
     ``time_offset``: seconds added to loop-clock times to get Unix time for
     ``log_time`` (default ``time.time() - time.monotonic()``, right for a
     CLOCK_MONOTONIC loop; pass ``time.time() - t0`` for a simulated clock
-    starting at t0); ``hist_bin`` / ``hist_max``: the loop's lateness histogram
-    (``cfg.loop.hist_bin`` / ``hist_max``).
+    starting at t0); ``settings``: the ``recording`` config section (default:
+    its defaults); ``hist_bin`` / ``hist_max``: the loop's lateness histogram
+    (``loop.hist_bin`` / ``hist_max``).
 
     Not thread-safe; lives in the sidecar process, never in the loop. Raises
     :class:`RecordingError` when the file cannot be created or written.
     """
 
-    def __init__(self, path: str | Path, *, config: dict[str, Any], design: dict[str, Any] | None = None,
+    def __init__(self, path: str | Path, *, config_doc: dict[str, Any], design: dict[str, Any] | None = None,
                  host: dict[str, Any] | None = None, run_info: dict[str, Any] | None = None,
                  settings: RecordingConfig | None = None, time_offset: float | None = None,
                  hist_bin: float = DEFAULT_BIN_WIDTH, hist_max: float = DEFAULT_HIST_MAX,
@@ -161,22 +162,13 @@ class Recorder:
         # The recorder sets chunk boundaries itself: the library's own size trigger is disabled.
         self._writer = Writer(self._file, chunk_size=1 << 62, compression=_COMPRESSION[self.settings.compression])
         try:
-            self._io(self._start, config, design, host, run_info, offset, hist_bin, hist_max)
+            self._io(self._start, config_doc, design, host, run_info, offset, hist_bin, hist_max)
         except BaseException:
             self._file.close()
             raise
 
-    @classmethod
-    def for_config(cls, path: str | Path, cfg: Any, *, design: dict[str, Any] | None = None,
-                   host: dict[str, Any] | None = None, run_info: dict[str, Any] | None = None,
-                   time_offset: float | None = None) -> "Recorder":
-        """A recorder with settings, histogram and config metadata taken from a :class:`rtctrl.config.Config`."""
-        return cls(path, config=cfg.to_dict(), design=design, host=host, run_info=run_info,
-                   settings=cfg.recording, time_offset=time_offset,
-                   hist_bin=cfg.loop.hist_bin, hist_max=cfg.loop.hist_max)
-
     # ------------------------------------------------------------------ writing
-    def _start(self, config: dict[str, Any], design: dict[str, Any] | None, host: dict[str, Any] | None,
+    def _start(self, config_doc: dict[str, Any], design: dict[str, Any] | None, host: dict[str, Any] | None,
                run_info: dict[str, Any] | None, offset: float, hist_bin: float, hist_max: float) -> None:
         w = self._writer
         w.start(profile=PROFILE, library=LIBRARY)
@@ -190,7 +182,7 @@ class Recorder:
             self._channel[topic] = w.register_channel(topic=topic, message_encoding=MESSAGE_ENCODING,
                                                       schema_id=sid)
         self._cycle_ch = self._channel[CYCLE_TOPIC]
-        w.add_metadata("rtctrl.config", encode_metadata(config))
+        w.add_metadata("rtctrl.config", encode_metadata(config_doc))
         if design is not None:
             w.add_metadata("rtctrl.design", encode_metadata(design))
         w.add_metadata("rtctrl.host", encode_metadata(host if host is not None else host_info()))

@@ -12,8 +12,8 @@ Two checks, in two places:
    at most :data:`MAX_PAYLOAD` bytes matching :data:`PAYLOAD_SCHEMA`. A bad
    command gets an error reply and never reaches the loop.
 2. **State** (in the loop, authoritative): the runner polls the mailbox each
-   cycle (``Sidecar.poll_command()``), asks :func:`refusal` and answers with
-   ``Sidecar.reply(cmd, ok, text)``. The rules (:data:`STATE_RULES`):
+   cycle (``Sidecar.poll_command()``), asks :func:`rtctrl.command_rules.refusal` and answers with
+   ``Sidecar.reply(cmd, ok, text)``. The rules (:data:`rtctrl.command_rules.STATE_RULES`):
 
    ================ ====================== ========================================
    verb             allowed when           effect (done by the loop)
@@ -37,7 +37,7 @@ Two checks, in two places:
                                            daemon shuts down cleanly
    ================ ====================== ========================================
 
-   (``START_TOLERANCE`` lives in :mod:`rtctrl.loop.runner`.) With the command
+   (``START_TOLERANCE`` and the rules live in :mod:`rtctrl.command_rules`.) With the command
    plane on, the loop keeps running until ``stop`` or a signal: after the
    trajectory's end, with the drives disabled and after a safety trip.
 
@@ -58,10 +58,12 @@ from typing import Callable
 import jsonschema
 import zenoh
 
+from rtctrl.command_rules import VERBS
+from rtctrl.errors import CommandError
 from rtctrl.telemetry.publisher import dumps
 from rtctrl.telemetry.ring import Channel
 from rtctrl.telemetry.session import Keys
-from rtctrl.telemetry.settings import VERBS, TelemetryConfig
+from rtctrl.telemetry.settings import TelemetryConfig
 
 #: Largest payload accepted (bytes); bigger ones are rejected unparsed.
 MAX_PAYLOAD = 1024
@@ -83,15 +85,6 @@ PAYLOAD_SCHEMA = {
 }
 _VALIDATOR = jsonschema.Draft202012Validator(PAYLOAD_SCHEMA)
 
-#: verb -> drive-set states (``drivers.base.DriveState`` names) it is allowed in; None = any.
-STATE_RULES: dict[str, tuple[str, ...] | None] = {
-    "enable": ("INACTIVE",),
-    "disable": ("ACTIVE",),
-    "start_trajectory": ("ACTIVE",),
-    "fault_reset": ("FAULT",),
-    "stop": None,
-}
-
 
 @dataclass(frozen=True, slots=True)
 class Command:
@@ -101,34 +94,9 @@ class Command:
     verb: str
 
 
-def refusal(verb: str, state: str, trajectory_running: bool, tripped: bool = False) -> str | None:
-    """Why ``verb`` is not allowed now (one line), or None when it is.
-
-    ``state`` is the drive set's state name (``drives.state.name``, e.g.
-    ``"ACTIVE"``), ``trajectory_running`` whether the reference is playing,
-    ``tripped`` whether a safety trip waits for ``fault_reset`` (the drives
-    may then be INACTIVE: a quick stop without a drive fault). The loop adds
-    the start-position check of ``start_trajectory``. RT-safe (no allocation
-    on the allowed path).
-    """
-    if verb == "fault_reset" and tripped:
-        return None
-    allowed = STATE_RULES.get(verb, ())
-    if allowed is not None and state not in allowed:
-        return f"{verb} not allowed in drive state {state} (needs {' or '.join(allowed) or 'nothing'})"
-    if verb == "enable" and tripped:
-        return "enable refused: a safety stop is pending (send fault_reset first)"
-    if verb == "start_trajectory" and trajectory_running:
-        return "start_trajectory refused: the trajectory is already running"
-    return None
-
-
-class CommandError(Exception):
-    """A command failed validation; ``str()`` is the reply text. Never leaves this module's callers."""
-
-
 def validate(key: str, payload: bytes, name: str, allowed: tuple[str, ...]) -> str:
-    """Check one command query: returns its verb or raises :class:`CommandError`."""
+    """Check one command query: returns its verb or raises :class:`rtctrl.errors.CommandError`
+    (``str()`` is the error reply's text)."""
     prefix = Keys(name).cmd("")
     if not key.startswith(prefix):
         raise CommandError(f"key {key!r} is not under {prefix}")

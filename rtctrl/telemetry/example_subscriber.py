@@ -12,7 +12,7 @@ It prints one line per status message (about 1 Hz) and whenever a daemon
 appears or goes (liveliness token), and at the end one line per robot:
 ``<name>: <n> telemetry messages, cycles <first>..<last>``. Copy it and put
 your own code into ``on_telemetry`` (called for every cycle record: a dict
-with the fields of ``rtctrl.loop.record.CYCLE_DTYPE``, e.g. ``y``, ``r``,
+with the fields of ``rtctrl.record.CYCLE_DTYPE``, e.g. ``y``, ``r``,
 ``u``, ``lateness``).
 
 Behind an access-controlled daemon (``config/zenoh-acl.json5``) pass the

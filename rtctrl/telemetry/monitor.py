@@ -13,7 +13,7 @@ import json
 import threading
 import time
 from collections import deque
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 import zenoh
@@ -106,20 +106,21 @@ class Monitor:
             sub.undeclare()
 
 
-def _state_names(states: list[int]) -> str:
-    try:
-        from drivers.base import DriveState
-    except ImportError:  # a monitor machine may have no drivers package
-        return " ".join(map(str, states))
-    return " ".join(DriveState(s).name if s in DriveState._value2member_map_ else str(s) for s in states)
+def _state_names(states: list[int], names: Mapping[int, str]) -> str:
+    return " ".join(names.get(s, str(s)) for s in states)
 
 
 def _us(x: float | None) -> str:
     return "-" if x is None else f"{x * 1e6:.0f}us"
 
 
-def render(snapshot: dict[str, dict]) -> str:
-    """The terminal view of a :meth:`Monitor.snapshot` (one block per robot)."""
+def render(snapshot: dict[str, dict], drive_states: Mapping[int, str] | None = None) -> str:
+    """The terminal view of a :meth:`Monitor.snapshot` (one block per robot).
+
+    ``drive_states``: record ``drive_state`` code -> name (``drivers.base.DriveState``);
+    None or a code missing there: the number is shown.
+    """
+    names = drive_states or {}
     if not snapshot:
         return "waiting for a daemon (rtctrl/<name>/...) ..."
     lines = []
@@ -143,7 +144,7 @@ def render(snapshot: dict[str, dict]) -> str:
         last = v.get("last")
         if last:
             torques = " ".join(f"{u:+7.3f}" for u in last["u"])
-            lines.append(f"  torque  [{torques}] Nm   drives {_state_names(last['drive_state'])}   "
+            lines.append(f"  torque  [{torques}] Nm   drives {_state_names(last['drive_state'], names)}   "
                          f"safety {st.get('safety', last['safety'])}")
         for ev in v["events"][-3:]:
             lines.append(f"  event   t={ev['t']:.3f} {ev['kind']}: {ev['text']}")

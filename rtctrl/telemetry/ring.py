@@ -11,7 +11,7 @@ four single-producer / single-consumer rings (:class:`SpscRing`):
 =========== ============== ========================================================
 ring        direction      slot
 =========== ============== ========================================================
-records     loop -> side   one :data:`~rtctrl.loop.record.CYCLE_DTYPE` record
+records     loop -> side   one :data:`~rtctrl.record.CYCLE_DTYPE` record
 events      loop -> side   :data:`EVENT_DTYPE` (t, kind, text, data as JSON bytes)
 commands    side -> loop   :data:`COMMAND_DTYPE` (id, verb code, expiry time)
 replies     loop -> side   :data:`REPLY_DTYPE` (id, ok, text)
@@ -36,7 +36,8 @@ from multiprocessing import shared_memory
 
 import numpy as np
 
-from rtctrl.errors import RtctrlError
+from rtctrl.errors import TelemetryError
+from rtctrl.record import CYCLE_DTYPE
 
 #: Event slot: ``t`` s (loop clock), short ``kind`` word, one ``text`` line,
 #: ``data`` = JSON object bytes (empty = None); ``truncated`` set when a field
@@ -44,7 +45,7 @@ from rtctrl.errors import RtctrlError
 EVENT_DTYPE = np.dtype([("t", "f8"), ("kind", "S32"), ("text", "S200"), ("data", "S512"),
                         ("truncated", "?")])
 #: Command slot: ``id`` (sidecar-chosen, > 0), ``verb`` (index into
-#: :data:`rtctrl.telemetry.settings.VERBS`) and ``expires`` (CLOCK_MONOTONIC s, the same
+#: :data:`rtctrl.command_rules.VERBS`) and ``expires`` (CLOCK_MONOTONIC s, the same
 #: clock in both processes): the loop drops a command it finds after that time.
 COMMAND_DTYPE = np.dtype([("id", "u4"), ("verb", "u1"), ("expires", "f8")])
 #: Reply slot: the command's ``id``, ``ok`` and one line of ``text``.
@@ -63,7 +64,7 @@ def _aligned(n: int) -> int:
     return (n + _ALIGN - 1) // _ALIGN * _ALIGN
 
 
-class RingError(RtctrlError):
+class RingError(TelemetryError):
     """The shared-memory channel cannot be built or opened."""
 
 
@@ -165,8 +166,6 @@ class Channel:
 
     def __init__(self, shm: shared_memory.SharedMemory, capacities: tuple[int, int, int, int],
                  owner: bool) -> None:
-        from rtctrl.loop.record import CYCLE_DTYPE
-
         self._shm = shm
         self._owner = owner
         self.capacities = capacities
@@ -182,8 +181,6 @@ class Channel:
     @staticmethod
     def size(capacities: tuple[int, int, int, int]) -> int:
         """Bytes of a segment with these ring capacities (records, events, commands, replies)."""
-        from rtctrl.loop.record import CYCLE_DTYPE
-
         dtypes = (CYCLE_DTYPE, EVENT_DTYPE, COMMAND_DTYPE, REPLY_DTYPE)
         return _aligned(_CTRL_WORDS * 8) + sum(SpscRing.nbytes(d, c) for d, c in zip(dtypes, capacities))
 

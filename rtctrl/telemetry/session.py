@@ -15,12 +15,8 @@ from typing import Sequence
 
 import zenoh
 
-from rtctrl.errors import RtctrlError
+from rtctrl.errors import TelemetryError
 from rtctrl.telemetry.settings import TelemetryConfig
-
-
-class TelemetryError(RtctrlError):
-    """A zenoh session cannot be opened or the sidecar cannot run."""
 
 
 class Keys:

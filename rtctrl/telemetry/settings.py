@@ -4,11 +4,10 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from rtctrl.command_rules import VERBS
 from rtctrl.schema import setting
 from rtctrl.errors import ConfigError
 
-#: Every command verb of the command plane (key ``rtctrl/<name>/cmd/<verb>``).
-VERBS = ("enable", "disable", "stop", "start_trajectory", "fault_reset")
 
 _NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")

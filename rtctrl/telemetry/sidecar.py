@@ -30,15 +30,20 @@ import os
 import signal
 import time
 import traceback
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, NoReturn
 
 import numpy as np
 
+from rtctrl.command_rules import VERBS
+from rtctrl.errors import TelemetryError
+from rtctrl.record import CYCLE_DTYPE, SAFETY
+from rtctrl.recording.settings import RecordingConfig
 from rtctrl.telemetry.commands import MAILBOX, Command
 from rtctrl.telemetry.ring import Channel
-from rtctrl.telemetry.session import TelemetryError
-from rtctrl.telemetry.settings import VERBS
+from rtctrl.telemetry.settings import TelemetryConfig
 
 _BATCH = 512           # records moved out of the ring per step
 _IDLE_SLEEP = 0.002    # s, sidecar poll period when the ring is empty
@@ -90,23 +95,43 @@ class RingSink:
         self._chan.set("closed", 1)
 
 
+@dataclass(frozen=True)
+class _Setup:
+    """Everything the sidecar process needs (sent to it pickled); see :class:`Sidecar`."""
+
+    telemetry: TelemetryConfig
+    recording: RecordingConfig
+    record_path: Path | None
+    config_doc: dict[str, Any]
+    run_info: dict[str, Any]
+    hist_bin: float
+    hist_max: float
+    loop_cpu: int | None
+
+
 class Sidecar:
     """Recording + telemetry consumer process fed through shared memory.
 
-    ``cfg``: the whole :class:`rtctrl.config.Config` (``telemetry``,
-    ``loop.hist_bin`` / ``hist_max`` and the resolved config for metadata);
-    ``record_path``: the MCAP file (None = no recording); ``run_info``: a
-    dict (e.g. controller kind, command line, start time; the design's gains,
-    gamma, a under ``"design"``, numpy arrays allowed) answered by the config
-    queryable and written as the recording's metadata (``design`` as
-    ``rtctrl.design``).
+    ``telemetry``, ``recording``: the two config sections it serves;
+    ``record_path``: the MCAP file (None = no recording); ``config_doc``: the
+    resolved configuration as a plain dict (``Config.to_dict()``), written as
+    the recording's ``rtctrl.config`` metadata and answered by the config
+    queryable; ``run_info``: a dict (e.g. controller kind, command line, start
+    time; the design's gains, gamma, a under ``"design"``, the host under
+    ``"host"``, numpy arrays allowed) answered by the config queryable and
+    written as the recording's metadata (``design`` as ``rtctrl.design``,
+    ``host`` as ``rtctrl.host``, the rest as ``rtctrl.run``); ``hist_bin`` /
+    ``hist_max``: the loop's lateness histogram (``loop.hist_bin`` /
+    ``hist_max``); ``loop_cpu``: the CPU the loop is pinned to
+    (``loop.realtime.cpu``; None = not pinned), which the sidecar keeps off.
     """
 
-    def __init__(self, cfg: Any, *, record_path: Path | None, run_info: dict) -> None:
-        self._cfg = cfg
-        self._record_path = None if record_path is None else Path(record_path)
-        self._run_info = dict(run_info)
-        self._caps = (cfg.telemetry.ring_capacity, 256, MAILBOX, MAILBOX)
+    def __init__(self, telemetry: TelemetryConfig, recording: RecordingConfig, *, record_path: Path | None,
+                 config_doc: dict[str, Any], run_info: dict[str, Any], hist_bin: float, hist_max: float,
+                 loop_cpu: int | None) -> None:
+        self._setup = _Setup(telemetry, recording, None if record_path is None else Path(record_path),
+                             dict(config_doc), dict(run_info), float(hist_bin), float(hist_max), loop_cpu)
+        self._caps = (telemetry.ring_capacity, 256, MAILBOX, MAILBOX)
         self._chan = Channel.create(*self._caps)
         self.sink = RingSink(self._chan)
         self._proc: mp.process.BaseProcess | None = None
@@ -117,9 +142,8 @@ class Sidecar:
         """Spawn the sidecar and wait until it consumes (session open, recorder open). Not RT."""
         ctx = mp.get_context("spawn")  # no fork of the loop's process (threads, locks)
         recv, send = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_main, name=f"rtctrl-sidecar-{self._cfg.telemetry.name}", daemon=True,
-                                 args=(self._chan.name, self._caps, self._cfg, self._record_path,
-                                       self._run_info, send, os.getpid()))
+        self._proc = ctx.Process(target=_main, name=f"rtctrl-sidecar-{self._setup.telemetry.name}", daemon=True,
+                                 args=(self._chan.name, self._caps, self._setup, send, os.getpid()))
         self._proc.start()
         send.close()
         self._conn = recv
@@ -224,13 +248,12 @@ class Sidecar:
 class _Consumer:
     """State of the sidecar process (everything here runs off the real-time path)."""
 
-    def __init__(self, chan: Channel, cfg: Any, record_path: Path | None, run_info: dict) -> None:
-        from rtctrl.loop.record import CYCLE_DTYPE, SAFETY
+    def __init__(self, chan: Channel, setup: _Setup) -> None:
         from rtctrl.loop.stats import DeadlineStats
         from rtctrl.recording.codec import encode_cycle
 
         self.chan = chan
-        self.tcfg = tcfg = cfg.telemetry
+        self.tcfg = tcfg = setup.telemetry
         self.encode = encode_cycle
         self.safety_names = SAFETY
         self.buf = np.zeros(_BATCH, dtype=CYCLE_DTYPE)
@@ -240,17 +263,17 @@ class _Consumer:
         self.period_records = 0
         self.period_sq_err = 0.0
         self.session = self.publisher = self.plane = self.recorder = None
-        config = {"name": tcfg.name, "config": cfg.to_dict(), "run_info": run_info}
-        if record_path is not None:
-            from rtctrl.recording import Recorder
+        run_info = setup.run_info
+        config = {"name": tcfg.name, "config": setup.config_doc, "run_info": run_info}
+        if setup.record_path is not None:
+            from rtctrl.recording.writer import Recorder
 
-            self.recorder = Recorder.for_config(record_path, cfg, design=run_info.get("design"),
-                                                host=run_info.get("host"),
-                                                run_info={k: v for k, v in run_info.items()
-                                                          if k not in ("design", "host")})
+            self.recorder = Recorder(setup.record_path, config_doc=setup.config_doc,
+                                     design=run_info.get("design"), host=run_info.get("host"),
+                                     run_info={k: v for k, v in run_info.items() if k not in ("design", "host")},
+                                     settings=setup.recording, hist_bin=setup.hist_bin, hist_max=setup.hist_max)
         # The recorder accounts every cycle it writes in the same DeadlineStats; without one, we do.
-        self.stats = None if self.recorder is not None else DeadlineStats(cfg.loop.hist_bin, cfg.loop.hist_max,
-                                                                            keep=None)
+        self.stats = None if self.recorder is not None else DeadlineStats(setup.hist_bin, setup.hist_max, keep=None)
         if tcfg.enabled:
             from rtctrl.telemetry.commands import CommandPlane
             from rtctrl.telemetry.publisher import Publisher
@@ -370,29 +393,29 @@ class _Consumer:
         return counters
 
 
-def _yield_to_the_loop(cfg: Any) -> None:
-    """Lower our priority, and keep off the loop's CPU when it is pinned (2 cores: contention is the risk)."""
-    os.nice(cfg.telemetry.sidecar_nice)
-    cpu = cfg.loop.realtime.cpu
-    others = os.sched_getaffinity(0) - {cpu}
-    if cpu is not None and others:
+def _yield_to_the_loop(nice: int, loop_cpu: int | None) -> None:
+    """Lower our priority by ``nice``, and keep off ``loop_cpu`` when the loop is pinned there
+    (2 cores: contention is the risk)."""
+    os.nice(nice)
+    others = os.sched_getaffinity(0) - {loop_cpu}
+    if loop_cpu is not None and others:
         os.sched_setaffinity(0, others)
 
 
-def _main(chan_name: str, caps: tuple, cfg: Any, record_path: Path | None, run_info: dict, conn,
+def _main(chan_name: str, caps: tuple[int, int, int, int], setup: _Setup, conn: Connection,
           parent_pid: int) -> None:
     """Entry point of the sidecar process."""
     # Ctrl-C goes to the whole process group: the loop decides when we stop,
     # so that the recording is always drained and closed.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _yield_to_the_loop(cfg)
+    _yield_to_the_loop(setup.telemetry.sidecar_nice, setup.loop_cpu)
     # SIGTERM to the whole process group (systemd, kill -- -PGID) reaches us before the loop has pushed
     # its last cycles: keep consuming until the loop closes the ring, within a grace period.
     stopping: list[float] = []
     signal.signal(signal.SIGTERM, lambda *_: stopping.append(time.monotonic()))
     try:
         chan = Channel.attach(chan_name, caps)
-        consumer = _Consumer(chan, cfg, record_path, run_info)
+        consumer = _Consumer(chan, setup)
     except Exception as exc:  # report why to the loop's process, which raises
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return

@@ -1,0 +1,142 @@
+"""Configuration of the CiA 402 drives over NMT and SDO, before the cycle starts (nothing here is RT).
+
+Uses the ``canopen`` package (public API only): NMT (reset communication, wait
+for every boot-up, start all nodes, wait for their operational heartbeats) and
+SDO through ``RemoteNode`` with our object dictionary. Per node,
+:func:`setup_node` checks the device type (CiA 402), the motor rated torque
+0x6076 and the encoder resolution 0x608F against ``drives.rated_torque`` /
+``drives.counts_per_rev``; writes the heartbeat producer time 0x1017, COB-ID
+SYNC 0x1005, cycle period 0x1006, quick stop option 0x605A = 2, max torque
+0x6072 (the torque limit), mode of operation 0x6060 = 10 (cyclic synchronous
+torque; 0x6061 read back); maps RPDO1 / TPDO1 as in
+:mod:`drivers.canopen402.objects` (transmission type 1, RPDO2 / TPDO2
+disabled) with ``PdoMap.save()`` and reads the mapping back. At the end the
+canopen notifier thread is stopped: the master's cyclic path owns the bus.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import TYPE_CHECKING
+
+import can
+import canopen
+
+from drivers.canopen402 import objects as ob
+from drivers.canopen402 import protocol as pr
+from drivers.canopen402.state402 import QS_OPTION_RAMP_TO_DISABLED
+from rtctrl.errors import ConfigError, DriveError, DriveTimeoutError
+
+if TYPE_CHECKING:
+    from drivers.settings import DrivesConfig
+
+#: canopen's notifier receive timeout (s): bounds how long stopping the notifier takes
+_NOTIFIER_CYCLE = 0.01
+
+
+def open_bus(settings: DrivesConfig) -> can.BusABC:
+    """The python-can bus of ``drives.interface`` / ``drives.channel``; :class:`DriveError` if it cannot open."""
+    try:
+        return can.Bus(interface=settings.interface, channel=settings.channel, bitrate=settings.bitrate)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        raise DriveError(f"cannot open CAN bus drives.interface={settings.interface} "
+                         f"drives.channel={settings.channel}: {exc}") from None
+
+
+def configure_drives(bus: can.BusABC, settings: DrivesConfig, *, period: float, max_torque_permille: int) -> None:
+    """Boot and set up every node of ``settings.node_ids`` on ``bus``; they end NMT operational.
+
+    ``period`` s is written as the cycle period 0x1006, ``max_torque_permille`` as 0x6072.
+    Raises :class:`DriveTimeoutError` (no boot-up / operational heartbeat within
+    ``drives.boot_timeout``, SDO timeout), :class:`ConfigError` (rated torque or encoder
+    resolution differ from the settings), :class:`DriveError` (anything else refused).
+    """
+    network = canopen.Network(bus)
+    network.NOTIFIER_CYCLE = _NOTIFIER_CYCLE
+    node_ids = tuple(settings.node_ids)
+    booted = {nid: threading.Event() for nid in node_ids}
+    started = {nid: threading.Event() for nid in node_ids}
+
+    def on_heartbeat(cid: int, data: bytearray, ts: float) -> None:
+        if data[0] == pr.NMT_BOOT_UP:
+            booted[cid - pr.COB_HEARTBEAT].set()
+        elif data[0] == pr.NMT_OPERATIONAL:
+            started[cid - pr.COB_HEARTBEAT].set()
+
+    for nid in node_ids:
+        network.subscribe(pr.COB_HEARTBEAT + nid, on_heartbeat)
+    network.connect()
+    try:
+        nodes = {}
+        for nid in node_ids:
+            node = canopen.RemoteNode(nid, ob.build_od(nid))
+            node.sdo.RESPONSE_TIMEOUT = settings.sdo_timeout
+            network.add_node(node)
+            nodes[nid] = node
+            node.nmt.send_command(pr.NMT_RESET_COMMUNICATION)     # -> boot-up
+        _wait_all(booted, settings, "a boot-up after NMT reset communication")
+        for nid, node in nodes.items():
+            setup_node(node, nid, settings, period=period, max_torque_permille=max_torque_permille)
+        network.nmt.send_command(pr.NMT_START)                    # all nodes
+        _wait_all(started, settings, "an operational heartbeat after NMT start")
+    except canopen.SdoCommunicationError as exc:
+        raise DriveTimeoutError(f"SDO configuration failed: {exc} (drives.sdo_timeout={settings.sdo_timeout:g} s)"
+                                ) from None
+    except canopen.SdoAbortedError as exc:
+        raise DriveError(f"SDO configuration refused by a drive: {exc}") from None
+    finally:
+        if network.notifier is not None:
+            network.notifier.stop()                               # the cyclic path owns the bus from here
+            network.notifier = None
+
+
+def _wait_all(events: dict[int, threading.Event], settings: DrivesConfig, what: str) -> None:
+    deadline = time.monotonic() + settings.boot_timeout
+    for nid, ev in events.items():
+        if not ev.wait(max(0.0, deadline - time.monotonic())):
+            raise DriveTimeoutError(f"node {nid} sent no {what} within drives.boot_timeout="
+                                    f"{settings.boot_timeout:g} s (drives.channel={settings.channel})")
+
+
+def setup_node(node: canopen.RemoteNode, nid: int, settings: DrivesConfig, *, period: float,
+               max_torque_permille: int) -> None:
+    """Check node ``nid``'s identity and scaling, write its parameters, map and verify RPDO1 / TPDO1 (SDO)."""
+    sdo = node.sdo
+    device_type = sdo[ob.DEVICE_TYPE].raw
+    if device_type & 0xFFFF != ob.DEVICE_PROFILE_402:
+        raise DriveError(f"node {nid} is not a CiA 402 drive (device type 0x{device_type:08X})")
+    rated = sdo[ob.RATED_TORQUE].raw
+    if abs(rated - settings.rated_torque * 1000) > 0.5:
+        raise ConfigError("drives.rated_torque", f"{settings.rated_torque:g} N m, but node {nid} reports motor "
+                          f"rated torque 0x6076 = {rated} mN m")
+    res = sdo[ob.ENCODER_RESOLUTION]
+    cpr = res[1].raw / max(res[2].raw, 1)
+    if cpr != settings.counts_per_rev:
+        raise ConfigError("drives.counts_per_rev", f"{settings.counts_per_rev}, but node {nid} reports "
+                          f"0x608F = {cpr:g} counts/rev")
+    sdo[ob.HEARTBEAT_TIME].raw = round(settings.heartbeat_producer * 1000)
+    sdo[ob.COB_ID_SYNC].raw = settings.sync_cob_id
+    sdo[ob.CYCLE_PERIOD].raw = round(period * 1e6)
+    sdo[ob.QUICK_STOP_OPTION].raw = QS_OPTION_RAMP_TO_DISABLED     # quick stop -> SWITCH ON DISABLED once stopped
+    sdo[ob.MAX_TORQUE].raw = max_torque_permille
+    sdo[ob.MODE].raw = ob.MODE_CST
+    if sdo[ob.MODE_DISPLAY].raw != ob.MODE_CST:
+        raise DriveError(f"node {nid} did not enter mode 10 (cyclic synchronous torque): 0x6061 = "
+                         f"{sdo[ob.MODE_DISPLAY].raw}")
+    for pdos, number, cob, mapping in ((node.rpdo, 1, pr.COB_RPDO1 + nid, ob.RPDO1_MAPPING),
+                                       (node.tpdo, 1, pr.COB_TPDO1 + nid, ob.TPDO1_MAPPING),
+                                       (node.rpdo, 2, pr.COB_RPDO2 + nid, ()),
+                                       (node.tpdo, 2, pr.COB_TPDO2 + nid, ())):
+        pdo = pdos[number]
+        pdo.clear()
+        for index, sub, _bits in mapping:
+            pdo.add_variable(index, sub)
+        pdo.cob_id = cob
+        pdo.trans_type = pr.TRANS_SYNC_EVERY
+        pdo.enabled = bool(mapping)
+        pdo.save()
+    for pdos, mapping in ((node.rpdo, ob.RPDO1_MAPPING), (node.tpdo, ob.TPDO1_MAPPING)):
+        pdos[1].read()
+        got = tuple((v.index, v.subindex, v.length) for v in pdos[1].map)
+        if got != mapping or not pdos[1].enabled or pdos[1].trans_type != pr.TRANS_SYNC_EVERY:
+            raise DriveError(f"node {nid}: PDO mapping read back as {got}, expected {mapping}")

@@ -1,0 +1,211 @@
+"""The composition root: every run is assembled here, once, from the configuration.
+
+The subsystems never see the whole :class:`~rtctrl.config.Config`: each takes its own
+section plus explicit values (the period, the robot, the reference). This module is the
+one place that reads the configuration as a whole and wires the parts together::
+
+    parts = Assembly(cfg, duration=None)       robot, reference, period, run length
+    plant = parts.plant()                       the simulated robot (sim backend, emulated drives)
+    drives = parts.drives()                     UNCONFIGURED drive set of drives.backend; with
+                                                drives.emulate also the emulated drives on its bus
+    design = parts.design()                     the offline H2 / H-inf / H_a designs (cached), or
+                                                None for a kind that needs none
+    controller = parts.controller(design)       the law of controller.kind
+    result = parts.run(clock=..., drives=..., controller=..., sinks=...)   the loop
+
+The daemon (``rtctrl run``), :func:`simulate` (``rtctrl simulate``, ``compare``, the
+tests) and the benchmarks all assemble through it. Building is not real-time; nothing
+here runs inside a cycle.
+"""
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any, Callable, Iterable
+
+import numpy as np
+
+from drivers import open_drives as open_backend
+from drivers.base import DriveSet, DriveWiring
+from rtctrl.control.base import Controller
+from rtctrl.control.factory import Gains, gains_from_design, make_controller
+from rtctrl.control.settings import KINDS
+from rtctrl.loop.clock import SimulatedClock
+from rtctrl.loop.runner import CommandPlane, RunResult, StopRequest, run as run_loop
+from rtctrl.loop.sinks import ArraySink
+from rtctrl.model import Robot
+from rtctrl.model.trajectory import Reference
+from rtctrl.protocols import Clock, CommandSource, RecordSink
+
+if TYPE_CHECKING:
+    from rtctrl.aniso.robot_design import RobotDesigns
+    from rtctrl.config import Config
+    from sim_hw.plant import Plant
+
+#: Disturbance samples prepared beyond the run (activation, overruns).
+_MARGIN_STEPS = 1000
+
+
+def run_length(cfg: Config, duration: float | None = None) -> float:
+    """Length of a run in s: ``duration`` when given, else ``loop.duration``, else the end
+    of the configured trajectory."""
+    if duration is not None:
+        return float(duration)
+    if cfg.loop.duration is not None:
+        return float(cfg.loop.duration)
+    return float(Reference(cfg.trajectory).t_end)
+
+
+def run_cycles(cfg: Config, duration: float | None = None) -> int:
+    """Number of cycles of a run: :func:`run_length` / ``loop.period``, at least 1."""
+    return max(1, int(round(run_length(cfg, duration) / cfg.loop.period)))
+
+
+class Assembly:
+    """The parts of one run of ``cfg``, built on demand; ``duration`` s overrides the run length.
+
+    ``robot`` and ``reference`` are built once and shared by every part (plant, controller,
+    command plane); ``period`` is ``loop.period``; ``length`` s and ``n_cycles`` the run's.
+    """
+
+    def __init__(self, cfg: Config, duration: float | None = None) -> None:
+        self.cfg = cfg
+        self.period = float(cfg.loop.period)
+        self.robot = Robot(cfg.robot)
+        self.reference = Reference(cfg.trajectory)
+        self.length = run_length(cfg, duration)
+        self.n_cycles = max(1, int(round(self.length / self.period)))
+
+    # ------------------------------------------------------------------ hardware
+    def plant(self) -> Plant:
+        """The simulated robot: the model with the ``plant`` mismatch, the disturbance when
+        enabled (samples prepared for the whole run: RT-safe sampling), at rest at the
+        trajectory's start."""
+        from rtctrl.model.disturbance import DisturbanceGenerator
+        from sim_hw.plant import Plant
+
+        cfg = self.cfg
+        gen = DisturbanceGenerator(cfg.disturbance, self.period) if cfg.disturbance.enabled else None
+        if gen is not None:
+            gen.prepare(int(math.ceil(self.length / self.period)) + _MARGIN_STEPS)
+        plant = Plant(self.robot, cfg.plant, self.period, gen)
+        plant.reset(self.reference.p0)
+        return plant
+
+    def drives(self, plant_factory: Callable[[], Any] | None = None) -> DriveSet:
+        """The UNCONFIGURED drive set of ``drives.backend``.
+
+        ``plant_factory()`` builds the simulated plant (default :meth:`plant`) of the sim
+        backend, or of the emulated CiA 402 drives that ``drives.emulate`` starts on the
+        master's channel (served inline by the master or by their own thread; closed with
+        the drive set).
+        """
+        cfg = self.cfg
+        factory = plant_factory or self.plant
+        wiring = DriveWiring(period=self.period, torque_limit=cfg.robot.u_max, plant_factory=factory)
+        if cfg.drives.backend == "sim" or cfg.drives.emulate == "none":
+            return open_backend(cfg.drives, wiring)
+        from sim_hw import emulated402
+
+        emu = emulated402.from_config(cfg.drives, factory(), max_torque=cfg.robot.u_max)
+        emu.start()                                              # serves SDO / NMT during configure()
+        try:
+            return open_backend(cfg.drives, DriveWiring(
+                period=self.period, torque_limit=cfg.robot.u_max,
+                peer=emu if cfg.drives.emulate == "inline" else None, owned=(emu,)))
+        except BaseException:
+            emu.close()
+            raise
+
+    # ------------------------------------------------------------------ control
+    def needs_design(self) -> bool:
+        """Whether ``controller.kind`` needs the offline design."""
+        return KINDS[self.cfg.controller.kind].design
+
+    def design(self, progress: Callable[[str], None] | None = None, *, force: bool = False) -> RobotDesigns | None:
+        """The robot designs of the configuration (from the design cache, else solved and
+        stored), or None when ``controller.kind`` needs none."""
+        if not self.needs_design():
+            return None
+        return load_design(self.cfg, progress, force=force, robot=self.robot)
+
+    def controller(self, design: RobotDesigns | None = None, *, gains: Gains | None = None) -> Controller:
+        """The controller of ``controller.kind``, its gains from ``gains`` or else from
+        ``design`` (loaded when None and the kind needs one). Not RT."""
+        cfg = self.cfg
+        if gains is None and self.needs_design():
+            gains = gains_from_design(cfg.controller, design if design is not None else self.design())
+        return make_controller(cfg.controller, gains, robot=self.robot, reference=self.reference,
+                               period=self.period, u_max=cfg.robot.u_max)
+
+    def start_distance(self, theta: np.ndarray) -> float:
+        """Distance (m) of the tool at the drive angles ``theta`` from the trajectory's start."""
+        return float(np.hypot(*(self.robot.fk(theta) - self.reference.p0)))
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, *, clock: Clock, drives: DriveSet, controller: Controller, sinks: Iterable[RecordSink] = (),
+            progress: Callable[[int, int], None] | None = None, stop: StopRequest | None = None,
+            commands: CommandSource | None = None) -> RunResult:
+        """Run the loop of ``loop`` for this run's length (:func:`rtctrl.loop.runner.run`);
+        ``commands`` (the sidecar's mailbox) turns the command plane on."""
+        plane = None if commands is None else CommandPlane(commands, self.start_distance)
+        return run_loop(self.cfg.loop, self.n_cycles, clock=clock, drives=drives, controller=controller,
+                        sinks=list(sinks), progress=progress, stop=stop, commands=plane)
+
+
+def load_design(cfg: Config, progress: Callable[[str], None] | None = None, *, force: bool = False,
+                robot: Robot | None = None) -> RobotDesigns:
+    """The robot designs of ``cfg`` (design cache, else solved and stored); see
+    :func:`rtctrl.aniso.robot_design.load_or_design`. Not RT (may solve SDPs)."""
+    from rtctrl.aniso.robot_design import load_or_design, robot_plant
+
+    plant = robot_plant(robot or Robot(cfg.robot), float(cfg.loop.period), cfg.design, cfg.disturbance)
+    return load_or_design(cfg.design, plant, progress, force=force)
+
+
+def build_plant(cfg: Config, duration: float | None = None) -> Plant:
+    """The simulated plant of ``cfg`` for a run of ``duration`` s (see :meth:`Assembly.plant`)."""
+    return Assembly(cfg, duration).plant()
+
+
+def open_drives(cfg: Config, plant_factory: Callable[[], Any] | None = None,
+                duration: float | None = None) -> DriveSet:
+    """The UNCONFIGURED drive set of ``cfg`` (see :meth:`Assembly.drives`)."""
+    return Assembly(cfg, duration).drives(plant_factory)
+
+
+def build_controller(cfg: Config, design: RobotDesigns | None = None) -> Controller:
+    """The controller of ``cfg.controller.kind`` (see :meth:`Assembly.controller`)."""
+    return Assembly(cfg).controller(design)
+
+
+def simulate(cfg: Config, controller: Controller | None = None,
+             progress: Callable[[int, int], None] | None = None, *, duration: float | None = None,
+             sinks: Iterable[RecordSink] = (), plant_hook: Callable[[Any], Any] | None = None) -> RunResult:
+    """Offline run on the simulated clock and the sim drive backend (the daemon's own loop).
+
+    Builds the configured controller when ``controller`` is None and the sim drives
+    regardless of ``drives.backend``; ``RunResult.records`` holds every cycle (further
+    ``sinks`` get them too). ``duration`` s overrides ``loop.duration`` (the plant
+    prepares its disturbance for it); ``plant_hook(plant) -> plant`` may wrap or inspect
+    the plant the drives are built on (:func:`rtctrl.compare.runner.run_controller`
+    observes the true positions through it). The real-time measures of
+    ``loop.realtime`` are not applied offline.
+    """
+    import dataclasses
+
+    sim_cfg = dataclasses.replace(
+        cfg,
+        drives=dataclasses.replace(cfg.drives, backend="sim", emulate="none"),
+        loop=dataclasses.replace(cfg.loop, realtime=type(cfg.loop.realtime)(), duration=run_length(cfg, duration)),
+    )
+    parts = Assembly(sim_cfg)
+    if controller is None:
+        controller = parts.controller()
+    array = ArraySink(parts.n_cycles)
+    factory = None if plant_hook is None else (lambda: plant_hook(parts.plant()))
+    drives = parts.drives(factory)
+    try:
+        return parts.run(clock=SimulatedClock(), drives=drives, controller=controller, sinks=[array, *sinks],
+                         progress=progress)
+    finally:
+        drives.shutdown()
