@@ -2,7 +2,8 @@
 
 For each controller kind, one run of the configured trajectory on the simulated plant
 (the comparison's model mismatch) through :func:`rtctrl.compare.runner.run_controller`
-(the comparison's own path), with the controller wrapped to time every ``update()`` with ``perf_counter``. Prints per kind:
+(the comparison's own path), with the controller wrapped to time every ``update()`` with
+``perf_counter``. Prints per kind:
 update median / p99 / max (us), whole simulated cycle (loop + plant + controller) in
 us per cycle, and the speed as a multiple of real time; then the time of the figures.
 BLAS is pinned to one thread as in the real-time process.
@@ -38,6 +39,9 @@ class _Timed:
 
     def reset(self, theta0, t0) -> None:
         self.inner.reset(theta0, t0)
+
+    def elapse(self, periods: int) -> None:
+        self.inner.elapse(periods)
 
     def update(self, k, fb, rec):
         t0 = time.perf_counter()

@@ -196,7 +196,8 @@ def master_hot_path(cycles: int, runs: int = 5) -> tuple[list[float], list[float
 def _master_frames(bus, k):
     for nid in (1, 2, 3, 4):
         bus.send(can.Message(arbitration_id=pr.COB_RPDO1 + nid,
-                             data=ob.pdo_struct(ob.RPDO1_MAPPING).pack(0x0F, k % 100), is_extended_id=False))
+                             data=ob.pdo_struct(ob.RPDO1_MAPPING).pack(0x0F, k % 100, k & 0xFF),
+                             is_extended_id=False))
     bus.send(can.Message(arbitration_id=pr.COB_SYNC, data=b"", is_extended_id=False))
 
 

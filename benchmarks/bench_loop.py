@@ -92,7 +92,8 @@ def hist_percentile(counts: np.ndarray, overflow: int, vmax: float, q: float) ->
 
 def measure(cfg, period: float, seconds: float, rt: bool) -> dict:
     # skip: one stall = one miss (like one late cyclictest wake-up); the supervisor's miss limit is lifted
-    lc = dataclasses.replace(cfg.loop, period=period, max_consecutive_misses=10**9, duration=seconds, overrun="skip",
+    lc = dataclasses.replace(cfg.loop, period=period, max_command_age=1.0, gate_seconds=0.0, duration=seconds,
+                             overrun="skip",
                              realtime=dataclasses.replace(cfg.loop.realtime, sched_fifo=rt, mlockall=rt,
                                                           cpu=1 if rt else None))
     c = dataclasses.replace(cfg, loop=lc)

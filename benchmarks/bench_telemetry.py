@@ -25,6 +25,18 @@ Both clocks are CLOCK_MONOTONIC of this machine.
     python benchmarks/bench_telemetry.py --seconds 20 --rounds 6
     python benchmarks/bench_telemetry.py --rt            # loop SCHED_FIFO + mlockall, pinned; helpers off its CPU
     python benchmarks/bench_telemetry.py --variants sidecar record-only telemetry-only   # attribute the cost
+    python benchmarks/bench_telemetry.py --soak 60       # sidecar RSS over 60 s at 500 Hz (flat?)
+
+``--soak S`` (``--rate HZ``, default 500) runs no loop: a synthetic producer
+pushes records into a real Sidecar (recording, telemetry to the subscriber
+process, command plane with a client sending a command per second) and the
+sidecar's RSS is sampled every second; printed: the samples and the growth
+rate over each half (MB/min). Before the fix the sidecar kept every cycle's
+durations for exact percentiles (24 B per cycle and per accumulator, in a
+doubling buffer: ~1 MB/min at 500 Hz); it now keeps the first
+``rtctrl.telemetry.sidecar.STATS_KEEP`` cycles (histogram percentiles beyond).
+What still grows is the MCAP writer's chunk index (one entry per closed
+chunk, ~0.4 kB, 2 per second: ~0.05 MB/min), bounded by rotating files.
 
 The subscriber (and the command client) run niced and, with ``--rt``, off
 the loop's CPU, as a dashboard on the control PC should; in production they
@@ -125,11 +137,17 @@ def barrage(endpoint: str, name: str, rate: float, stop, cpu: int | None) -> Non
     """A command client: malformed and state-refused commands at ``rate`` per second."""
     _avoid(cpu)
     z = _peer([], [endpoint])
+    import uuid
+
+    replayed = json.dumps({"nonce": str(uuid.uuid4())}).encode()
     bad = [("cmd/enable", b"not json"), ("cmd/bogus", b""), ("cmd/stop", b'{"x": 1}'),
-           ("cmd/enable", b""), ("cmd/fault_reset", b"[]")]
+           ("cmd/enable", b""), ("cmd/fault_reset", b"[]"), ("cmd/stop", b"[" * 1000),
+           ("cmd/disable", replayed), ("cmd/disable", replayed), ("cmd/enable", None)]
     i = 0
     while not stop.is_set():
         key, payload = bad[i % len(bad)]
+        if payload is None:           # valid, refused by the loop's state rules (enable while ACTIVE)
+            payload = json.dumps({"nonce": str(uuid.uuid4())}).encode()
         for _ in z.get(f"rtctrl/{name}/{key}", payload=payload, timeout=2.0):
             pass
         i += 1
@@ -168,7 +186,8 @@ def run_variant(variant: str, seconds: float, sub_endpoint: str, tmp: Path, ctx,
     port = free_port()
     name = "bench-" + variant.replace("+", "-")
     cfg = config.load(None, [
-        "trajectory.duration=1000", "trajectory.t_end=1000", "loop.max_consecutive_misses=1000000",
+        "trajectory.duration=1000", "trajectory.t_end=1000", "loop.max_command_age=1.0",
+        "loop.allow_degraded=true",
         f"telemetry.name={name}", f"telemetry.listen=[tcp/127.0.0.1:{port}]",
         f"telemetry.connect=[{sub_endpoint}]", f"telemetry.commands={'true' if variant == 'sidecar+cmd' else 'false'}",
         f"telemetry.sidecar_nice={nice}", *rt,
@@ -240,16 +259,104 @@ def loop_side_cost() -> tuple[float, float]:
     from rtctrl.record import new_records
     from rtctrl.telemetry.commands import MAILBOX
     from rtctrl.telemetry.ring import Channel
-    from rtctrl.telemetry.sidecar import RingSink
+    from rtctrl.telemetry.sidecar import RingSink, Sidecar
 
     n = 200_000
-    chan = Channel.create(n + 1, 4, MAILBOX, MAILBOX)
+    chan = Channel.create(n + 1, 4, MAILBOX)
     sink, rec = RingSink(chan), new_records(1)[0]
     push = timeit.timeit(lambda: sink.push(rec), number=n) / n
-    poll = timeit.timeit(chan.commands.pop, number=n) / n
+    side = Sidecar.__new__(Sidecar)           # the loop's side of the mailbox only (stop ring, then commands)
+    side._chan = chan
+    poll = timeit.timeit(side.poll_command, number=n) / n
     sink._records = sink._events = None
+    side._chan = None
     chan.close()
     return push, poll
+
+
+def _rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def soak(seconds: float, rate: float) -> dict:
+    """Sidecar RSS while a synthetic producer pushes ``rate`` records/s for ``seconds`` (see the docstring).
+
+    Returns ``{"t": [...], "rss": [...], "first_half": MB/min, "second_half": MB/min, "dropped": n}``."""
+    from rtctrl.record import new_records
+    from rtctrl.telemetry.sidecar import Sidecar
+
+    ctx = mp.get_context("spawn")
+    sub_endpoint = f"tcp/127.0.0.1:{free_port()}"
+    ready, done, out = ctx.Event(), ctx.Event(), ctx.Queue()
+    sub = ctx.Process(target=subscriber, args=(sub_endpoint, ready, done, out, None), daemon=True)
+    sub.start()
+    ready.wait(30)
+    port = free_port()
+    cfg = config.load(None, ["telemetry.name=soak", f"telemetry.listen=[tcp/127.0.0.1:{port}]",
+                             f"telemetry.connect=[{sub_endpoint}]", "telemetry.commands=true"])
+    stop_client = ctx.Event()
+    client = ctx.Process(target=barrage, args=(f"tcp/127.0.0.1:{port}", "soak", 1.0, stop_client, None), daemon=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        side = Sidecar(cfg.telemetry, cfg.recording, record_path=Path(tmp) / "soak.mcap", config_doc=cfg.to_dict(),
+                       run_info={"bench": "soak"}, hist_bin=cfg.loop.hist_bin, hist_max=cfg.loop.hist_max,
+                       loop_cpu=None)
+        side.start()
+        client.start()
+        rec = new_records(1)[0]
+        ts, rss = [], []
+        t0 = time.monotonic()
+        k = 0
+        next_sample = 0.0
+        while True:
+            now = time.monotonic()
+            if now - t0 >= seconds:
+                break
+            while k <= (now - t0) * rate:                 # catch up in bursts: the rate, not the spacing
+                rec["cycle"], rec["t_deadline"] = k, t0 + k / rate
+                rec["t_wake"] = rec["t_deadline"]
+                rec["lateness"] = 1e-5 * (k % 97)
+                rec["u"] = np.arange(4.0) * 0.01 * (k % 1000)
+                rec["y"] = (0.1 * np.sin(k / rate), 0.0)
+                rec["drive_state"] = 2                    # ACTIVE: the client's enable is refused by state
+                side.sink.push(rec)
+                k += 1
+                cmd = side.poll_command()
+                if cmd is not None:
+                    side.reply(cmd, False, f"{cmd.verb} not allowed in drive state ACTIVE (soak)")
+            if now - t0 >= next_sample:
+                ts.append(now - t0)
+                rss.append(_rss_mb(side.pid))
+                next_sample += 1.0
+            time.sleep(0.002)
+        stop_client.set()
+        counters = side.stop()
+        client.join(10)
+    done.set()
+    out.get(timeout=30)
+    sub.join(10)
+    t, r = np.asarray(ts), np.asarray(rss)
+    half = len(t) // 2
+
+    def slope(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.polyfit(a, b, 1)[0] * 60.0) if len(a) >= 2 else float("nan")
+
+    return {"t": t, "rss": r, "first_half": slope(t[:half], r[:half]), "second_half": slope(t[half:], r[half:]),
+            "dropped": counters["ring_dropped"], "records": k, "ok": counters["ok"]}
+
+
+def print_soak(seconds: float, rate: float) -> None:
+    res = soak(seconds, rate)
+    print(f"sidecar RSS, {seconds:g} s at {rate:g} records/s ({res['records']} records, ring dropped "
+          f"{res['dropped']}), recording + telemetry + command plane:")
+    for t, m in zip(res["t"][:: max(1, len(res["t"]) // 12)], res["rss"][:: max(1, len(res["t"]) // 12)]):
+        print(f"  t {t:6.1f} s  RSS {m:7.2f} MB")
+    print(f"growth: first half {res['first_half']:+.3f} MB/min, second half {res['second_half']:+.3f} MB/min "
+          f"(second half over {res['t'][-1] - res['t'][len(res['t']) // 2]:.0f} s: "
+          f"{res['rss'][-1] - res['rss'][len(res['rss']) // 2]:+.2f} MB)")
 
 
 def pct(x: np.ndarray, q: float) -> float:
@@ -266,7 +373,13 @@ def main() -> None:
                     help="which variants to run (off is the reference and always runs)")
     ap.add_argument("--rt", action="store_true", help="loop under SCHED_FIFO 80 + mlockall, pinned to the "
                     "last CPU (the sidecar then keeps off that CPU); needs the privilege")
+    ap.add_argument("--soak", type=float, default=None, metavar="S",
+                    help="instead: the sidecar RSS soak for S seconds (no loop)")
+    ap.add_argument("--rate", type=float, default=500.0, help="records/s of --soak")
     args = ap.parse_args()
+    if args.soak is not None:
+        print_soak(args.soak, args.rate)
+        return
     cpu = max(os.sched_getaffinity(0)) if args.rt else None
     rt = ["loop.realtime.sched_fifo=true", "loop.realtime.mlockall=true", f"loop.realtime.cpu={cpu}"] if args.rt else []
     ctx = mp.get_context("spawn")

@@ -109,6 +109,9 @@ class NullController:
     def reset(self, theta0, t0) -> None:
         self.i = 0
 
+    def elapse(self, periods: int) -> None:
+        """No state to carry (the loop's time-true skip, after the refactor)."""
+
     def update(self, k, fb, rec):
         i = self.i
         if i < self.n:
@@ -153,13 +156,19 @@ class NullDrives:
     def write(self, u) -> None:
         pass
 
+    def elapse(self, periods: int) -> None:
+        pass
+
 
 # ----------------------------------------------------------------------------- sessions
 def _cfg(api: Api, args, duration: float, extra: tuple[str, ...] = ()):
-    """The configuration of a probe run of ``duration`` s: sim backend, overrun skip, no miss limit."""
+    """The configuration of a probe run of ``duration`` s: sim backend, overrun skip, no stop on timing
+    (the miss rule before the refactor; the command-age rule, the start-up gate and the anytime
+    fallback after it)."""
+    lifted = (["loop.max_command_age=1.0", "loop.gate_seconds=0", "controller.anytime=false"] if api.new
+              else ["loop.max_consecutive_misses=1000000000"])
     return api.config.load(args.config, ["drives.backend=sim", "drives.emulate=none", "loop.overrun=skip",
-                                         "loop.max_consecutive_misses=1000000000", f"loop.duration={duration:.6f}",
-                                         *args.set, *extra])
+                                         *lifted, f"loop.duration={duration:.6f}", *args.set, *extra])
 
 
 class LoopSession:

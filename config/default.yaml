@@ -85,6 +85,7 @@ controller:                     # online law (rtctrl.control); Q_* are square ro
   estimator_form: absolute      # absolute (A(x_hat), B(x_hat)) | deviation (paper eq. 1/13: x_hat = x* + dx_hat, x* under u_r)
   solver: cholesky              # cholesky (normal equations) | qr (paper eqs. 39-41, Householder QR) | reduced (exact 2-forces-per-step reduction; 5x faster at N = 40); same optimum
   torque_limit: box             # box = box-constrained first move (exact, active set) falling back to saturate | saturate = uniform scaling (keeps the direction)
+  anytime: true                 # MPC kinds: apply the certified static law u = K_x x + K_r r when the solve would miss the write deadline (solver_status fallback)
   box_max_iter: 8               # iterations, active-set budget of the box-constrained solve per cycle
   tuned:                        # weights of kind mpc_tuned (found by the automatic search of rtctrl compare)
     q_yr: [1.0, 1.0]            # 1/m, diagonal of Q_yr of the tuned MPC (x, y)
@@ -93,8 +94,8 @@ controller:                     # online law (rtctrl.control); Q_* are square ro
 loop:
   period: 0.002                 # s, control period T; deadlines t0 + k*T on CLOCK_MONOTONIC
   spin: 0.0002                  # s, sleep until deadline - spin, then busy-wait to the deadline (< period)
-  overrun: catch_up             # catch_up = run late cycles back to back (plants stepped per cycle: sim, emulated); skip = jump to the next future deadline, count skipped (real drives)
-  max_consecutive_misses: 5     # cycles, this many consecutive deadline misses -> safety stop
+  overrun: skip                 # skip = jump to the next future deadline, count the skipped ones; the reference follows wall time | catch_up = run late cycles back to back (deterministic replays)
+  max_command_age: 0.1          # s, safety stop when the drives' newest torque command is older (the loop stalled); shorter stalls are recorded events
   stale_limit: 3                # cycles, feedback older than this on any drive -> safety stop
   divergence_limit: 0.005       # m, |estimated - measured tool position| beyond this ...
   divergence_cycles: 25         # cycles, ... for this many consecutive cycles (a non-finite estimate at once) = estimator diverged
@@ -103,6 +104,8 @@ loop:
   duration: null                # s, run length; null = until the trajectory ends
   hist_bin: 1.0e-05             # s, lateness histogram bin width
   hist_max: 0.005               # s, lateness histogram upper end (beyond: overflow count)
+  gate_seconds: 1.0             # s, start-up gate: feedback-only cycles before enabling; measures the platform (timing certificate); 0 = none
+  allow_degraded: false         # enable even when the gate finds that the platform cannot hold the period
   realtime:                     # OS real-time measures, each off by default; refused -> one warning + a recorded fact
     sched_fifo: false           # run the loop under SCHED_FIFO
     priority: 80                # 1..99, SCHED_FIFO priority
@@ -127,6 +130,8 @@ drives:                         # drive backend and CAN bus (CiA 402 cyclic sync
   sdo_timeout: 0.5              # s, SDO response timeout during configuration
   boot_timeout: 2.0             # s, configure() waits this long for every node's boot-up / operational heartbeat
   enable_timeout: 1.0           # s, activate() / fault_reset() wait this long for the CiA 402 state machine
+  command_timeout: 0.2          # s, the drives' own timeout: no RPDO/SYNC for this long -> each drive quick-stops itself (EMCY 0x8250); > loop.max_command_age
+  liveness_cycles: 3            # SYNCs, this many SYNCs with an unchanged master cycle counter (RPDO1 byte 4, object 0x2000) -> the drive quick-stops itself (EMCY 0xFF01)
   emulate: none                 # none; inline = emulated CiA 402 drives in this process, stepped right after each SYNC; thread = same, own thread
 
 recording:                      # MCAP recording of every cycle, one file per run
@@ -150,6 +155,8 @@ telemetry:                      # zenoh keys rtctrl/<name>/{telemetry,status,eve
   status_period: 1.0            # s, period of .../status (> 0, <= 60)
   ring_capacity: 8192           # records, shared-memory ring loop -> sidecar; a sidecar this far behind drops (counted) (>= 16)
   sidecar_nice: 10              # nice value of the sidecar process (0..19); it also avoids loop.realtime.cpu when set
+  sidecar_restarts: 3           # a dead (or hung) sidecar is restarted this often per run, each time into <stem>-2.mcap, -3 ...; 0 = never
+  sidecar_grace: 0.5            # s, command plane on: no sidecar (no remote stop) for this long -> the loop stops the robot
   commands: false               # serve the command plane .../cmd/<verb> (restrict senders with zenoh ACL: config/zenoh-acl.json5)
   command_verbs: [enable, disable, stop, start_trajectory, fault_reset]  # verbs accepted when commands are on
   command_timeout: 1.0          # s, a command the loop has not taken by then expires: not carried out, error reply (> 0, <= 30)

@@ -181,6 +181,19 @@ class DriveSet(ABC):
             raise DriveError(f"write() refused non-finite torque {np.asarray(torque, float).tolist()} N m")
         self._write(self._u)
 
+    def elapse(self, periods: int) -> None:
+        """``periods`` control periods passed without a cycle (the loop skipped deadlines). RT-safe.
+
+        Real drives need nothing: time passes for them too, and they hold their last command
+        (until their own command timeout). A simulated backend steps its plant through the
+        same periods with the held command, so that its time stays the loop's wall time.
+        """
+        if periods > 0 and self._state == DriveState.ACTIVE:
+            self._elapse(periods)
+
+    def _elapse(self, periods: int) -> None:
+        """Backend hook of :meth:`elapse` (default: nothing to do)."""
+
     def quick_stop(self) -> None:
         """Zero torque and quick-stop every drive, in any state (RT-safe).
 

@@ -6,7 +6,14 @@ Two backends, chosen by ``backend``:
 * ``canopen402``: a CiA 402 master over a python-can interface (SYNC, PDO,
   NMT, heartbeat, EMCY; SDO setup of cyclic synchronous torque mode 10).
   ``emulate`` starts emulated CiA 402 drives (``sim_hw.emulated402``) on the
-  same channel in this process, for hardware-in-the-loop runs on a virtual bus.
+  same channel in this process, for hardware-in-the-loop runs on a virtual bus
+  (``rtctrl emulate`` runs them in a process of their own).
+
+The drives protect themselves: the master configures on each one the RPDO1
+deadline monitoring (``command_timeout``, CiA 301 event timer 0x1400 sub 5),
+the master liveness limit (``liveness_cycles``, 0x2001) and the abort
+connection option 0x6007 = quick stop (see :mod:`drivers.canopen402.objects`).
+:func:`check_timeouts` is the cross-section rule (control period, loop command age).
 """
 from __future__ import annotations
 
@@ -55,6 +62,15 @@ class DrivesConfig:
                                   gt=0.0)
     enable_timeout: float = setting(1.0, unit="s", doc="activate() / fault_reset(): wait this long for the CiA "
                                     "402 state machine to reach its target", gt=0.0)
+    command_timeout: float = setting(0.2, unit="s", doc="drive-side command timeout: a drive in OPERATION "
+                                     "ENABLED that receives no RPDO (or no SYNC) for this long quick-stops by "
+                                     "itself and sends EMCY 0x8250 (0x8100 for SYNC); written as the RPDO1 event "
+                                     "timer 0x1400 sub 5 in whole ms; must exceed 2 x loop.period and "
+                                     "loop.max_command_age", gt=0.0, le=65.535)
+    liveness_cycles: int = setting(3, unit="SYNCs", doc="a drive in OPERATION ENABLED that receives this many "
+                                   "consecutive SYNCs with an unchanged master cycle counter (RPDO1 byte 4, "
+                                   "object 0x2000) quick-stops by itself and sends EMCY 0xFF01 (a SYNC producer "
+                                   "running on while the control loop is stuck); written to 0x2001", ge=1, le=255)
     emulate: str = setting("none", doc="start emulated CiA 402 drives on the same channel in this process: none; "
                            "inline = stepped by the master right after its SYNC (deterministic, one thread); "
                            "thread = served by their own thread", choices=("none", "inline", "thread"))
@@ -69,3 +85,25 @@ class DrivesConfig:
                               f" got {self.heartbeat_consumer:g}")
         if self.emulate != "none" and self.backend != "canopen402":
             raise ConfigError("emulate", f"needs backend canopen402, got backend {self.backend}")
+        if round(self.command_timeout * 1000) < 1:
+            raise ConfigError("command_timeout", f"is written in whole ms (0x1400 sub 5): must be >= 0.001 s, "
+                              f"got {self.command_timeout:g}")
+
+
+def check_timeouts(drives: DrivesConfig, period: float, max_command_age: float) -> None:
+    """The cross-section timing rules of the canopen402 backend (for rtctrl.config; a no-op for the others).
+
+    ``drives.command_timeout`` (the drives' own deadline) must exceed two control periods
+    ``period`` s (one late cycle must not stop the drives) and ``max_command_age`` s (the loop's
+    own stop rule, loop.max_command_age, acts first). Raises :class:`ConfigError` naming
+    ``drives.command_timeout``.
+    """
+    if drives.backend != "canopen402":
+        return
+    timeout = round(drives.command_timeout * 1000) / 1000      # what the drives get (whole ms)
+    if timeout <= 2 * period:
+        raise ConfigError("drives.command_timeout", f"{timeout:g} s must be > 2 x loop.period = "
+                          f"{2 * period:g} s (one late cycle must not stop the drives)")
+    if timeout <= max_command_age:
+        raise ConfigError("drives.command_timeout", f"{timeout:g} s must be > loop.max_command_age = "
+                          f"{max_command_age:g} s (the loop's own stop rule must act before the drives' one)")

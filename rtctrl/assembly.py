@@ -26,7 +26,6 @@ import numpy as np
 
 from drivers import open_drives as open_backend
 from drivers.base import DriveSet, DriveWiring
-from rtctrl.control.base import Controller
 from rtctrl.control.factory import Gains, gains_from_design, make_controller
 from rtctrl.control.settings import KINDS
 from rtctrl.loop.clock import SimulatedClock
@@ -34,7 +33,7 @@ from rtctrl.loop.runner import CommandPlane, RunResult, StopRequest, run as run_
 from rtctrl.loop.sinks import ArraySink
 from rtctrl.model import Robot
 from rtctrl.model.trajectory import Reference
-from rtctrl.protocols import Clock, CommandSource, RecordSink
+from rtctrl.protocols import Clock, CommandSource, Controller, RecordSink
 
 if TYPE_CHECKING:
     from rtctrl.aniso.robot_design import RobotDesigns
@@ -133,7 +132,9 @@ class Assembly:
         ``design`` (loaded when None and the kind needs one). Not RT."""
         cfg = self.cfg
         if gains is None and self.needs_design():
-            gains = gains_from_design(cfg.controller, design if design is not None else self.design())
+            chosen = design if design is not None else self.design()
+            assert chosen is not None                      # needs_design(): design() loads one
+            gains = gains_from_design(cfg.controller, chosen)
         return make_controller(cfg.controller, gains, robot=self.robot, reference=self.reference,
                                period=self.period, u_max=cfg.robot.u_max)
 
@@ -144,12 +145,15 @@ class Assembly:
     # ------------------------------------------------------------------ the loop
     def run(self, *, clock: Clock, drives: DriveSet, controller: Controller, sinks: Iterable[RecordSink] = (),
             progress: Callable[[int, int], None] | None = None, stop: StopRequest | None = None,
-            commands: CommandSource | None = None) -> RunResult:
+            commands: CommandSource | None = None,
+            on_enabled: Callable[[dict[str, Any] | None], None] | None = None) -> RunResult:
         """Run the loop of ``loop`` for this run's length (:func:`rtctrl.loop.runner.run`);
-        ``commands`` (the sidecar's mailbox) turns the command plane on."""
-        plane = None if commands is None else CommandPlane(commands, self.start_distance)
+        ``commands`` (the sidecar's mailbox) turns the command plane on; ``on_enabled`` is
+        called once the drives are enabled (with the start-up gate's certificate)."""
+        plane = (None if commands is None
+                 else CommandPlane(commands, self.start_distance, grace=self.cfg.telemetry.sidecar_grace))
         return run_loop(self.cfg.loop, self.n_cycles, clock=clock, drives=drives, controller=controller,
-                        sinks=list(sinks), progress=progress, stop=stop, commands=plane)
+                        sinks=list(sinks), progress=progress, stop=stop, commands=plane, on_enabled=on_enabled)
 
 
 def load_design(cfg: Config, progress: Callable[[str], None] | None = None, *, force: bool = False,

@@ -1,9 +1,11 @@
 """The ``rtctrl`` command line.
 
 Each subcommand lives in ``rtctrl/commands/<name>.py`` and provides
-``add_arguments(parser)`` and ``run(args, cfg) -> int``; modules are imported
-only when their subcommand runs, so ``rtctrl --help`` stays fast and a
-subscriber machine needs no solver.
+``add_arguments(parser)`` and ``run(args, cfg) -> int``, and may provide
+``on_start()``, called first, before the arguments and the configuration are read
+(the daemon installs its signal handlers there); modules are imported only when
+their subcommand runs, so ``rtctrl --help`` stays fast and a subscriber machine
+needs no solver.
 
 Errors: a :class:`~rtctrl.errors.ConfigError` prints one line and exits 2,
 any other :class:`~rtctrl.errors.RtctrlError` prints one line and exits 1;
@@ -28,6 +30,7 @@ COMMANDS: dict[str, str] = {
     "stats": "deadline statistics and tracking metrics of an MCAP recording",
     "plot": "draw the time histories of an MCAP recording as PNG",
     "recover": "turn a truncated MCAP recording into a valid file",
+    "emulate": "run emulated CiA 402 drives and the plant in their own process on a python-can channel",
 }
 
 
@@ -60,7 +63,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     # Subcommand arguments are added only for the chosen command (lazy imports).
     chosen = next((a for a in argv if a in COMMANDS), None)
     if chosen is not None:
-        _command_module(chosen).add_arguments(subparsers[chosen])
+        module = _command_module(chosen)
+        getattr(module, "on_start", lambda: None)()
+        module.add_arguments(subparsers[chosen])
     args = parser.parse_args(argv)
     try:
         from rtctrl import config

@@ -95,7 +95,7 @@ _FLOAT = re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
 _SafeLoader: Any = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml when present: 10x faster
 
 
-class _ConfigLoader(_SafeLoader):  # type: ignore[misc, valid-type]
+class _ConfigLoader(_SafeLoader):
     """The safe YAML loader for configurations: ``1e-3`` is a float and a duplicate key is
     refused (aliases and deep nesting are refused before, by :func:`_check_events`)."""
 
@@ -118,13 +118,13 @@ def _check_events(text: str) -> None:
     :data:`MAX_DEPTH` (no recursion bomb), from the parser's events, before anything is built."""
     depth = 0
     for event in yaml.parse(text, Loader=_SafeLoader):
+        line = event.start_mark.line + 1 if event.start_mark is not None else "?"
         if isinstance(event, yaml.AliasEvent):
-            raise yaml.YAMLError(f"line {event.start_mark.line + 1}: YAML aliases (*{event.anchor}) are not "
-                                 "allowed in a configuration")
+            raise yaml.YAMLError(f"line {line}: YAML aliases (*{event.anchor}) are not allowed in a configuration")
         if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
             depth += 1
             if depth > MAX_DEPTH:
-                raise yaml.YAMLError(f"line {event.start_mark.line + 1}: nested deeper than {MAX_DEPTH} levels")
+                raise yaml.YAMLError(f"line {line}: nested deeper than {MAX_DEPTH} levels")
         elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
             depth -= 1
 
@@ -267,11 +267,11 @@ def _join(path: str, name: str) -> str:
 def _convert(tp: Any, value: Any, path: str, meta: Any) -> Any:
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        options = [a for a in typing.get_args(tp) if a is not type(None)]
         if value is None:
             return None
-        return _convert(args[0], value, path, meta)
-    if dataclasses.is_dataclass(tp):
+        return _convert(options[0], value, path, meta)
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return _build(tp, {} if value is None else value, path)
     if origin is tuple:
         args = typing.get_args(tp)
@@ -329,6 +329,7 @@ def _check_range(value: Any, path: str, meta: Any) -> None:
 def _check_whole(cfg: Config) -> None:
     """Rules that span sections: the reference inside the workspace, the bus budget."""
     from drivers.canopen402.bus import check_config as check_bus
+    from drivers.settings import check_timeouts
     from rtctrl.model import Robot
     from rtctrl.model.trajectory import Reference
 
@@ -338,6 +339,7 @@ def _check_whole(cfg: Config) -> None:
         robot.check_workspace(ref.path_points())
     except RtctrlError as exc:
         raise ConfigError("trajectory", f"leaves the workspace: {exc}") from None
+    check_timeouts(cfg.drives, cfg.loop.period, cfg.loop.max_command_age)
     try:
         check_bus(cfg.drives, cfg.loop.period)
     except RtctrlError as exc:

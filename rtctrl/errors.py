@@ -53,6 +53,10 @@ class ControlError(RtctrlError):
     """An online control law cannot produce a command."""
 
 
+class TimingError(RtctrlError):
+    """The platform cannot hold the configured period (the start-up gate refused to enable)."""
+
+
 class DriveError(RtctrlError):
     """A drive or the drive bus misbehaved."""
 

@@ -18,7 +18,7 @@ RecordSink     ``loop.sinks.ArraySink``, ``EventLog``,              ``push``, ``
 from __future__ import annotations
 
 from collections import deque
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -27,7 +27,10 @@ if TYPE_CHECKING:
 
 
 class Clock(Protocol):
-    """Absolute time in s and a way to wait for it."""
+    """Absolute time in s and a way to wait for it; ``simulated`` clocks never sleep (offline
+    runs: the start-up gate has nothing to measure there)."""
+
+    simulated: bool
 
     def now(self) -> float:
         """Current time (s). RT-safe."""
@@ -61,6 +64,10 @@ class DriveSet(Protocol):
         """Command the four torques (N m). RT-safe."""
         ...
 
+    def elapse(self, periods: int) -> None:
+        """``periods`` periods passed without a cycle (skipped deadlines). RT-safe."""
+        ...
+
     def quick_stop(self) -> None:
         """Stop every drive now. RT-safe; must not raise on a healthy bus."""
         ...
@@ -71,9 +78,16 @@ class DriveSet(Protocol):
 
 
 class Controller(Protocol):
-    """An online law: feedback -> four torques (see :class:`rtctrl.control.base.Controller`)."""
+    """An online law: feedback -> four torques (see :class:`rtctrl.control.base.Controller`).
+
+    The loop sets ``now`` (its clock) once and ``deadline`` (s, on that clock) every cycle:
+    the time by which the command must be ready; an anytime law falls back to its cheap
+    certified law when its solve would not finish by then.
+    """
 
     kind: str
+    deadline: float
+    now: Callable[[], float]
 
     def reset(self, theta0: np.ndarray, t0: float) -> None:
         """Start the estimate at rest at the drive angles ``theta0`` (4,) rad. Not RT."""
@@ -83,23 +97,36 @@ class Controller(Protocol):
         """One cycle at reference index ``k``; fills ``rec``'s controller fields. RT-safe."""
         ...
 
+    def elapse(self, periods: int) -> None:
+        """``periods`` periods passed without an update (skipped deadlines). RT-safe."""
+        ...
+
 
 class Command(Protocol):
     """One command taken from the mailbox."""
 
-    id: int
-    verb: str
+    @property
+    def id(self) -> int: ...
+
+    @property
+    def verb(self) -> str: ...
 
 
 class CommandSource(Protocol):
-    """The loop's side of the command plane: a mailbox polled once per cycle."""
+    """The loop's side of the command plane: a mailbox polled once per cycle. ``lost`` is
+    True while the process serving it is gone (no remote stop can arrive), ``lost_since``
+    the time (CLOCK_MONOTONIC s) it became so; both plain attribute reads, RT-safe."""
+
+    lost: bool
+    lost_since: float | None
 
     def poll_command(self) -> Command | None:
         """The next waiting command, or None. RT-safe on the empty path."""
         ...
 
-    def reply(self, cmd: Command, ok: bool, text: str) -> None:
-        """Answer ``cmd`` (one line). Rare; not on the empty path."""
+    def reply(self, cmd: Any, ok: bool, text: str) -> None:
+        """Answer ``cmd`` (a command this source's :meth:`poll_command` returned) with one line.
+        Rare; not on the empty path."""
         ...
 
 
@@ -114,7 +141,10 @@ class RecordSink(Protocol):
     ``text`` one human line, ``data`` a small JSON-ready dict or None.
     """
 
-    dropped: int
+    @property
+    def dropped(self) -> int:
+        """Records dropped so far (the consumer fell behind)."""
+        ...
 
     def push(self, rec: np.void) -> None: ...
 

@@ -11,6 +11,7 @@ Field meanings:
 
 ============== ========== ==========================================================
 cycle          i8         deadline index k (t_deadline = t0 + k*T); gaps = skipped
+seq            i8         consecutive number of the executed cycle (no gaps)
 t_deadline     f8  s      the cycle's absolute deadline (release time)
 t_wake         f8  s      when the loop actually woke for it
 lateness       f8  s      t_wake - t_deadline (>= 0 on a real clock)
@@ -20,6 +21,7 @@ d_write        f8  s      drives.write() duration
 d_total        f8  s      read start -> write end
 missed         ?          the cycle finished after the next deadline (t_deadline + T)
 skipped        i4         deadlines skipped just before this cycle (overrun policy skip)
+command_age    f8  s      age of the newest torque command the drives hold, at the write (or the wake)
 y              (2,)f8 m   measured tool position (FK of the encoder angles)
 xhat           (4,)f8     state estimate [px, py, vx, vy] (m, m/s)
 r              (2,)f8 m   reference position at this cycle
@@ -45,6 +47,7 @@ import numpy as np
 
 CYCLE_DTYPE = np.dtype([
     ("cycle", "i8"),
+    ("seq", "i8"),
     ("t_deadline", "f8"),
     ("t_wake", "f8"),
     ("lateness", "f8"),
@@ -54,6 +57,7 @@ CYCLE_DTYPE = np.dtype([
     ("d_total", "f8"),
     ("missed", "?"),
     ("skipped", "i4"),
+    ("command_age", "f8"),
     ("y", "f8", (2,)),
     ("xhat", "f8", (4,)),
     ("r", "f8", (2,)),
@@ -77,8 +81,9 @@ class SolverStatus(IntEnum):
     INACCURATE = 2    # solved, accuracy below the request (result still used)
     MAX_ITER = 3      # iteration limit reached (result used, flagged)
     INFEASIBLE = 4    # no feasible point; fallback command used
-    FALLBACK = 5      # solve skipped or rejected; previous / fallback command used
+    FALLBACK = 5      # solve skipped (no time left) or failed; the certified static H_a law ran
     ERROR = 6         # the solver raised; fallback command used
+    SATURATED = 7     # the move was scaled down into the torque box (saturate, or the box solve's budget ran out)
 
 
 #: code -> name of every ``solver_status`` value.
@@ -93,9 +98,10 @@ class SafetyCode(IntEnum):
     HEARTBEAT_LOST = 2        # a drive's heartbeat / bus communication was lost
     STALE_FEEDBACK = 3        # no fresh TPDO for more than loop.stale_limit cycles
     ESTIMATOR_DIVERGED = 4    # the state estimate left its plausible region
-    DEADLINE_MISSES = 5       # loop.max_consecutive_misses consecutive misses
+    COMMAND_AGE = 5           # the drives' command older than loop.max_command_age (the loop stalled)
     EXCEPTION = 6             # read / update / write raised
     NONFINITE = 7             # the command or the measurement is not finite
+    SIDECAR_LOST = 8          # command plane on, no sidecar for telemetry.sidecar_grace: no remote stop left
 
 
 #: code -> name of every ``safety`` value.

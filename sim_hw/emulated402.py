@@ -40,14 +40,48 @@ Timing (one SYNC = one control period, the same as the ``sim`` backend)::
 So the torque written in cycle k is applied during period k, and the
 feedback read in cycle k+1 is the state at the end of period k.
 
+A controlword written by SDO (0x6040) takes effect at once, without SYNC, as on
+real drives (canopen's ``BaseNode402`` can enable a drive by SDO alone); the
+statusword an SDO upload returns follows at once too. The automatic
+transitions (14 at the end of a fault reaction, 12 after a quick stop with
+0x605A in 1..4) take place at the drive's next internal cycle: the next SYNC,
+or, without SYNC, one communication cycle period 0x1006 (1 ms when 0) later on
+the drive's own clock.
+
+Self-protection (CiA 301 / 402; objects in :mod:`drivers.canopen402.objects`),
+on the drives' own ``clock``: while OPERATION ENABLED and NMT operational, a
+drive whose RPDO1 event timer 0x1400 sub 5 is set and that has received an
+RPDO1 since NMT start watches the time since its last RPDO1 and its last
+SYNC. When either reaches the event timer it reacts as the abort connection
+option code 0x6007 says (3 = quick stop -> SWITCH ON DISABLED with 0x605A = 2;
+1 = fault; 2 = disable voltage; 0 = none), the torque is off at once, and it
+sends EMCY 0x8250 (RPDO timeout; also when both stopped) or 0x8100 (SYNC
+timeout while its RPDOs still arrive), error register 0x11. With the master
+cycle counter 0x2000 mapped into an RPDO and a liveness limit 0x2001 = n > 0, n
+consecutive SYNCs in OPERATION ENABLED whose RPDOs did not change the counter
+(or brought none) cause the same reaction with EMCY 0xFF01. Every reaction is
+also appended to :attr:`Emulated402Drives.reactions`. The supervision error is
+cleared (EMCY error reset) by the next shutdown command (transition 2).
+
+Where the timers are checked: the serving thread (:meth:`Emulated402Drives.start`)
+wakes at the next deadline by itself, so a drive reacts within a fraction of a
+millisecond of its timeout whatever the master does. Inline emulation
+(:meth:`~Emulated402Drives.poll`) checks them only when the master polls - right
+after its own SYNC - so a stalled inline master also stalls its drives'
+supervision: the RPDO timeout can fire only in thread mode or in a process of
+its own (``rtctrl emulate``). The plant advances one period per SYNC: while the
+master is silent the emulated robot does not move.
+
 Faults come from a :class:`sim_hw.faults.FaultInjector` (``faults=``).
 """
 from __future__ import annotations
 
 import math
+import os
 import struct
 import threading
 import time
+from collections import deque
 from typing import TYPE_CHECKING, Any, Callable, Iterable, cast
 
 import can
@@ -58,15 +92,22 @@ from canopen.sdo import SdoAbortedError
 
 from drivers.canopen402 import objects as ob
 from drivers.canopen402 import protocol as pr
+from drivers.canopen402.setup import bus_options
 from drivers.canopen402.state402 import QS_OPTIONS_TO_DISABLED, STATUSWORD, S402, device_transition
+from rtctrl.errors import DriveError
 from sim_hw.faults import DELAY, DROP, SEND, FaultInjector
 
 if TYPE_CHECKING:
     from drivers.settings import DrivesConfig
 
-_EMCY = struct.Struct("<HB5x")
+_EMCY = struct.Struct("<HBH3x")       # error code, error register, statusword after the reaction
 _TWO_PI = 2.0 * math.pi
 _ERR_REG_PDO_LENGTH = pr.ERR_REG_GENERIC | pr.ERR_REG_COMMUNICATION
+_ERR_REG_SUPERVISION = pr.ERR_REG_GENERIC | pr.ERR_REG_COMMUNICATION
+_TICK = 0.01                          # s: longest wait of the serving thread between two timer checks
+_INTERNAL_CYCLE = 0.001               # s: internal cycle of a drive without cycle period 0x1006
+#: the error codes of the self-protection reactions
+_SUPERVISION_CODES = (pr.EMCY_RPDO_TIMEOUT, pr.EMCY_COMMUNICATION, pr.EMCY_LIVENESS)
 
 
 class _NoTask:
@@ -152,6 +193,10 @@ class EmulatedDrive:
         self.error_code = self.error_register = pr.EMCY_NO_ERROR
         self.position = self.velocity = self.torque_raw = 0
         self.statusword = STATUSWORD[self.state]
+        self.t_state = self._owner._clock()         # when the current 402 state was entered (own clock)
+        self.counter = 0                            # master cycle counter 0x2000, as last latched
+        self.counter_fresh = False                  # the last SYNC latched a changed counter
+        self.stale_syncs = 0                        # consecutive SYNCs in OE with an unchanged counter
         self.reset_communication()
 
     def reset_communication(self) -> None:
@@ -160,8 +205,14 @@ class EmulatedDrive:
         for index in [i for i in store if i in ob.COMMUNICATION_AREA]:
             del store[index]
         self.nmt = pr.NMT_PRE_OPERATIONAL
+        self.disarm()
         self.pdo_dirty = True
         self.reload()
+
+    def disarm(self) -> None:
+        """Deadline monitoring off until the next RPDO1 (NMT start, reset, after a reaction)."""
+        self.t_rpdo: float | None = None            # last RPDO1 (own clock); None = monitoring not armed
+        self.t_sync: float | None = None            # last SYNC since monitoring was armed
 
     def _obj(self, index: int, sub: int = 0) -> Any:
         obj = self.local.object_dictionary[index]
@@ -180,6 +231,11 @@ class EmulatedDrive:
         cpr = self._u32(ob.ENCODER_RESOLUTION, 1) / max(self._u32(ob.ENCODER_RESOLUTION, 2), 1)
         self.counts_per_rad = cpr / _TWO_PI
         self.qs_option = self._u32(ob.QUICK_STOP_OPTION)
+        self.abort_option = self._u32(ob.ABORT_CONNECTION)
+        period = self._u32(ob.CYCLE_PERIOD) / 1e6
+        self.internal_cycle = period if period > 0.0 else _INTERNAL_CYCLE
+        self.command_timeout = self._u32(ob.RPDO_COMM, ob.PDO_EVENT_TIMER) / 1000.0   # RPDO1 event timer
+        self.liveness_limit = self._u32(ob.LIVENESS_LIMIT)
         for kind, pdos in ((ob.RPDO_COMM, self.rpdo), (ob.TPDO_COMM, self.tpdo)):
             for i, pdo in enumerate(pdos):
                 cob = self._u32(kind + i, 1)
@@ -194,6 +250,7 @@ class EmulatedDrive:
                 pdo.latched = None
                 pdo.msg = can.Message(arbitration_id=pdo.cob_id, data=bytearray(pdo.codec.size),
                                       is_extended_id=False)
+        self.counter_mapped = any(ob.MASTER_COUNTER in p.fields for p in self.rpdo if p.enabled)
         self.pdo_dirty = False
         self._owner._index_cob_ids()
 
@@ -205,7 +262,7 @@ class EmulatedDrive:
         return {ob.STATUSWORD: self.statusword, ob.CONTROLWORD: self.controlword,
                 ob.POSITION_ACTUAL: self.position, ob.VELOCITY_ACTUAL: self.velocity,
                 ob.TORQUE_ACTUAL: self.torque_raw, ob.TARGET_TORQUE: self.target,
-                ob.MODE: self.mode, ob.MODE_DISPLAY: self.mode_display,
+                ob.MODE: self.mode, ob.MODE_DISPLAY: self.mode_display, ob.MASTER_COUNTER: self.counter,
                 ob.ERROR_CODE: self.error_code, ob.ERROR_REGISTER: self.error_register}.get(index)
 
     def _on_write(self, index: int, subindex: int, od: Any, data: bytes) -> None:
@@ -225,13 +282,16 @@ class EmulatedDrive:
             if subindex == 2 and value > pr.TRANS_SYNC_MAX:
                 raise SdoAbortedError(pr.ABORT_VALUE_RANGE)  # only synchronous PDOs
         elif index == ob.CONTROLWORD:
-            self.controlword = value
+            self.command(value, self._owner._clock())     # at once, without SYNC (as real drives)
         elif index == ob.TARGET_TORQUE:
             self.target = value
         elif index == ob.MODE:
             self.set_mode(value)
+        elif index == ob.MASTER_COUNTER:
+            self.counter_fresh = self.counter_fresh or value != self.counter
+            self.counter = value
         if index in ob.COMMUNICATION_AREA or index in (ob.RATED_TORQUE, ob.MAX_TORQUE, ob.ENCODER_RESOLUTION,
-                                                  ob.QUICK_STOP_OPTION):
+                                                  ob.QUICK_STOP_OPTION, ob.ABORT_CONNECTION, ob.LIVENESS_LIMIT):
             self.pdo_dirty = True          # applied by reload() after the store (callbacks run first)
 
     def set_mode(self, mode: int) -> None:
@@ -241,7 +301,9 @@ class EmulatedDrive:
 
     # ------------------------------------------------------------------ cyclic
     def latch(self) -> None:
-        """SYNC: apply the RPDOs received since the previous SYNC, then the controlword."""
+        """SYNC: apply the RPDOs received since the previous SYNC (the controlword follows in
+        :meth:`advance_state`); notes whether they changed the master cycle counter."""
+        self.counter_fresh = False
         for pdo in self.rpdo:
             data = pdo.latched
             if data is None:
@@ -252,28 +314,131 @@ class EmulatedDrive:
                     self.controlword = value
                 elif index == ob.TARGET_TORQUE:
                     self.target = value
+                elif index == ob.MASTER_COUNTER:
+                    if value != self.counter:
+                        self.counter_fresh = True
+                    self.counter = value
                 else:
                     self.set_mode(value)
 
-    def advance_state(self) -> None:
-        """Automatic transitions of the previous SYNC's state, then the controlword's transition."""
-        if self.state == S402.FAULT_REACTION_ACTIVE:
-            self.state = S402.FAULT                                   # 14
-        elif self.state == S402.QUICK_STOP_ACTIVE and self.qs_option in QS_OPTIONS_TO_DISABLED:
-            self.state = S402.SWITCH_ON_DISABLED                      # 12 (stopped: torque is off)
-        cw = self.controlword
-        new = device_transition(self.state, cw, self.prev_cw)
-        self.prev_cw = cw
-        if self.state == S402.FAULT and new != S402.FAULT:
-            self.error_code = self.error_register = pr.EMCY_NO_ERROR
-            self._owner._send(self.node_id, self.emcy_msg.arbitration_id, _EMCY.pack(pr.EMCY_NO_ERROR, 0))
+    def _set_state(self, new: S402, now: float) -> None:
+        """Enter ``new``; leaving FAULT (15) or, after a supervision error, SWITCH ON DISABLED by a
+        shutdown command (2) clears the error with an EMCY error reset."""
+        old = self.state
+        if new == old:
+            return
         self.state = new
+        self.statusword = STATUSWORD[new]
+        self.t_state = now
+        self.stale_syncs = 0
+        if old == S402.FAULT or (self.error_code and old == S402.SWITCH_ON_DISABLED
+                                 and new == S402.READY_TO_SWITCH_ON):
+            self.error_code = self.error_register = pr.EMCY_NO_ERROR
+            self.emcy(pr.EMCY_NO_ERROR, 0)
 
-    def fault(self, code: int, register: int) -> None:
+    def automatic(self, now: float) -> None:
+        """The automatic transitions that end a transient state (at the drive's next internal cycle)."""
+        if self.state == S402.FAULT_REACTION_ACTIVE:
+            self._set_state(S402.FAULT, now)                          # 14
+        elif self.state == S402.QUICK_STOP_ACTIVE and self.qs_option in QS_OPTIONS_TO_DISABLED:
+            self._set_state(S402.SWITCH_ON_DISABLED, now)             # 12 (stopped: torque is off)
+
+    def command(self, controlword: int, now: float) -> None:
+        """Apply ``controlword`` to the 402 state machine now (SDO write, or the SYNC's latched RPDO)."""
+        self.controlword = controlword
+        new = device_transition(self.state, controlword, self.prev_cw)
+        self.prev_cw = controlword
+        self._set_state(new, now)
+
+    def advance_state(self, now: float) -> None:
+        """SYNC: automatic transitions of the previous SYNC's state, then the controlword's transition."""
+        self.automatic(now)
+        self.command(self.controlword, now)
+
+    def emcy(self, code: int, register: int) -> None:
+        """Send an EMCY frame (error code, error register, the current statusword)."""
+        self._owner._send(self.node_id, self.emcy_msg.arbitration_id, _EMCY.pack(code, register, self.statusword))
+
+    def fault(self, code: int, register: int, now: float) -> None:
         """Transition 13: fault reaction (torque off), EMCY."""
-        self.state = S402.FAULT_REACTION_ACTIVE
+        self._set_state(S402.FAULT_REACTION_ACTIVE, now)
         self.error_code, self.error_register = code, register
-        self._owner._send(self.node_id, self.emcy_msg.arbitration_id, _EMCY.pack(code, register))
+        self.emcy(code, register)
+
+    # ------------------------------------------------------------------ self-protection (own clock)
+    def abort_connection(self, code: int, now: float, text: str) -> None:
+        """The reaction of abort connection option code 0x6007 to a communication failure: state change,
+        torque off at once, EMCY ``code``; monitoring disarmed until the next RPDO1."""
+        option = self.abort_option
+        if option == pr.ABORT_FAULT:
+            self._set_state(S402.FAULT_REACTION_ACTIVE, now)          # 13, then FAULT at the next internal cycle
+        elif option == pr.ABORT_DISABLE_VOLTAGE:
+            self._set_state(S402.SWITCH_ON_DISABLED, now)
+        elif option == pr.ABORT_QUICK_STOP:
+            self._set_state(S402.QUICK_STOP_ACTIVE, now)              # 11
+            if self.qs_option in QS_OPTIONS_TO_DISABLED:              # torque mode: the stop is immediate (12)
+                self._set_state(S402.SWITCH_ON_DISABLED, now)
+        if self.state != S402.OPERATION_ENABLED:
+            self.torque_raw = 0
+        self.error_code, self.error_register = code, _ERR_REG_SUPERVISION
+        self.disarm()
+        self.emcy(code, _ERR_REG_SUPERVISION)
+        owner = self._owner
+        owner.reactions.append((now, self.node_id, code, f"{text} -> {self.state.name}"))
+        owner.reaction_count += 1
+
+    def supervise(self, now: float) -> None:
+        """Own-clock checks: the RPDO1 / SYNC deadlines in OPERATION ENABLED, the end of a transient state."""
+        state = self.state
+        if state == S402.OPERATION_ENABLED:
+            timeout, t_rpdo = self.command_timeout, self.t_rpdo
+            if timeout <= 0.0 or t_rpdo is None or self.nmt != pr.NMT_OPERATIONAL:
+                return
+            rpdo_age = now - t_rpdo
+            sync_age = now - (t_rpdo if self.t_sync is None else self.t_sync)
+            if rpdo_age >= timeout or (sync_age >= timeout and rpdo_age > 0.5 * timeout):
+                self.abort_connection(pr.EMCY_RPDO_TIMEOUT, now, f"no RPDO for {rpdo_age * 1e3:.1f} ms "
+                                      f"(event timer {timeout * 1e3:.0f} ms)")
+            elif sync_age >= timeout:
+                self.abort_connection(pr.EMCY_COMMUNICATION, now, f"no SYNC for {sync_age * 1e3:.1f} ms "
+                                      f"(event timer {timeout * 1e3:.0f} ms)")
+        elif self.transient() and now - self.t_state >= self.internal_cycle:
+            self.automatic(now)
+
+    def transient(self) -> bool:
+        """In a state that ends by itself at the next internal cycle (14; 12 with 0x605A in 1..4)."""
+        return self.state == S402.FAULT_REACTION_ACTIVE or (self.state == S402.QUICK_STOP_ACTIVE
+                                                            and self.qs_option in QS_OPTIONS_TO_DISABLED)
+
+    def next_deadline(self) -> float | None:
+        """Own-clock time of this drive's next :meth:`supervise` event (None: nothing pending)."""
+        state = self.state
+        if state == S402.OPERATION_ENABLED:
+            if self.command_timeout <= 0.0 or self.t_rpdo is None or self.nmt != pr.NMT_OPERATIONAL:
+                return None
+            return min(self.t_rpdo, self.t_rpdo if self.t_sync is None else self.t_sync) + self.command_timeout
+        if self.transient():
+            return self.t_state + self.internal_cycle
+        return None
+
+    def rearmed(self) -> None:
+        """The first RPDO1 after a reaction that left the drive enabled (0x6007 = 0): the
+        communication error is gone (EMCY error reset)."""
+        if self.error_code in _SUPERVISION_CODES and self.state == S402.OPERATION_ENABLED:
+            self.error_code = self.error_register = pr.EMCY_NO_ERROR
+            self.emcy(pr.EMCY_NO_ERROR, 0)
+
+    def check_liveness(self, now: float) -> None:
+        """SYNC, after the transitions: count the SYNCs in OE that did not change the master cycle counter."""
+        if self.state != S402.OPERATION_ENABLED or not self.liveness_limit or not self.counter_mapped:
+            self.stale_syncs = 0
+        elif self.counter_fresh:
+            self.stale_syncs = 0
+        else:
+            self.stale_syncs += 1
+            if self.stale_syncs >= self.liveness_limit:
+                self.abort_connection(pr.EMCY_LIVENESS, now, f"master cycle counter 0x2000 unchanged for "
+                                      f"{self.stale_syncs} SYNCs (limit 0x2001 = {self.liveness_limit})")
 
     def torque_command(self) -> float:
         """N m this drive applies over the coming period (none unless NMT operational, OPERATION
@@ -304,8 +469,11 @@ class Emulated402Drives:
     ``encoder_angles()``, ``drive_velocities()``, ``applied_torque`` (the
     :class:`sim_hw.plant.Plant` interface). Serve the bus with :meth:`start`
     (own thread) or :meth:`poll` (caller's thread); not both at once.
-    ``clock`` drives the heartbeat producers (tests pass a simulated clock).
-    ``sync_time`` (s) is the CPU time of the last SYNC handling (plant step included).
+    ``clock`` drives the heartbeat producers and the self-protection timers (tests pass a
+    simulated clock). ``sync_time`` (s) is the CPU time of the last SYNC handling (plant step
+    included). ``reactions`` holds the latest self-protection reactions as
+    ``(t, node id, EMCY code, text)`` (appended by the serving thread; a bounded deque),
+    ``reaction_count`` counts them all.
     """
 
     def __init__(self, plant: Any, *, channel: str, interface: str = "virtual", bitrate: int | None = None,
@@ -317,8 +485,9 @@ class Emulated402Drives:
         self.faults = faults
         self._clock = clock
         if bus is None:
-            bus = (can.Bus(interface=interface, channel=channel) if bitrate is None
-                   else can.Bus(interface=interface, channel=channel, bitrate=bitrate))
+            options = bus_options(interface)
+            bus = (can.Bus(interface=interface, channel=channel, **options) if bitrate is None
+                   else can.Bus(interface=interface, channel=channel, bitrate=bitrate, **options))
         self.bus = bus
         od_kwargs = dict(rated_torque=rated_torque, counts_per_rev=counts_per_rev, heartbeat=heartbeat,
                          max_torque_permille=min(65535, round(max_torque / rated_torque * 1000)))
@@ -331,6 +500,8 @@ class Emulated402Drives:
         self._u = np.zeros(len(self.nodes))
         self.sync_count = 0
         self.sync_time = 0.0
+        self.reactions: deque[tuple[float, int, int, str]] = deque(maxlen=256)
+        self.reaction_count = 0             # reactions ever appended (the deque keeps the latest)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._closed = False
@@ -340,13 +511,27 @@ class Emulated402Drives:
             self._send(d.node_id, d.hb_msg.arbitration_id, bytes([pr.NMT_BOOT_UP]))
 
     # ------------------------------------------------------------------ serving
-    def start(self) -> None:
-        """Serve the bus from a background thread until :meth:`stop`."""
+    def start(self, priority: int = 0) -> None:
+        """Serve the bus from a background thread until :meth:`stop`.
+
+        ``priority`` 1..99 runs that thread SCHED_FIFO (as a drive's firmware is hard real-time: its
+        timers fire on time on a loaded host too); :class:`DriveError` when not permitted (needs
+        root, CAP_SYS_NICE or RLIMIT_RTPRIO). 0 = the caller's policy."""
         if self._thread is not None:
             return
+        if not 0 <= priority <= 99:
+            raise DriveError(f"SCHED_FIFO priority must be 1..99 (0 = off), got {priority}")
         self._stop.clear()
-        self._thread = threading.Thread(target=self._serve, name="emulated402", daemon=True)
+        ready = threading.Event()
+        failed: list[BaseException] = []
+        self._thread = threading.Thread(target=self._serve, args=(priority, ready, failed), name="emulated402",
+                                        daemon=True)
         self._thread.start()
+        ready.wait()
+        if failed:
+            self.stop()
+            raise DriveError(f"cannot serve the emulated drives with SCHED_FIFO priority {priority}: {failed[0]} "
+                             "(needs root, CAP_SYS_NICE or RLIMIT_RTPRIO)")
 
     @property
     def serving(self) -> bool:
@@ -361,7 +546,8 @@ class Emulated402Drives:
             self._thread = None
 
     def poll(self) -> int:
-        """Handle every frame already received, then due heartbeats; returns the number of frames."""
+        """Handle every frame already received, then the own-clock timers (self-protection, transient
+        states) and due heartbeats; returns the number of frames."""
         n = 0
         recv = self.bus.recv
         while True:
@@ -370,16 +556,43 @@ class Emulated402Drives:
                 break
             self.handle(msg)
             n += 1
-        self._heartbeats(self._clock())
+        self.supervise(self._clock())
         return n
 
-    def _serve(self) -> None:
-        recv = self.bus.recv
-        while not self._stop.is_set():
-            msg = recv(0.01)
+    def supervise(self, now: float) -> None:
+        """The own-clock checks of every drive at ``now``, then due heartbeats."""
+        for d in self.nodes:
+            d.supervise(now)
+        self._heartbeats(now)
+
+    def next_due(self, now: float) -> float:
+        """Own-clock time of the next timer event (heartbeat, deadline, transient state), at most one
+        tick after ``now``."""
+        due = now + _TICK
+        for d in self.nodes:
+            if d.hb_period > 0.0 and d.next_hb < due:
+                due = d.next_hb
+            t = d.next_deadline()
+            if t is not None and t < due:
+                due = t
+        return due
+
+    def _serve(self, priority: int, ready: threading.Event, failed: list[BaseException]) -> None:
+        if priority:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))   # this thread only
+            except (AttributeError, OSError) as exc:
+                failed.append(exc)
+                ready.set()
+                return
+        ready.set()
+        recv, clock, stop = self.bus.recv, self._clock, self._stop
+        while not stop.is_set():
+            now = clock()
+            msg = recv(min(_TICK, max(0.0, self.next_due(now) - now)))     # wake at the next deadline
             if msg is not None:
                 self.handle(msg)
-            self._heartbeats(self._clock())
+            self.supervise(clock())
 
     def close(self) -> None:
         """Stop serving and release the bus (idempotent)."""
@@ -409,10 +622,15 @@ class Emulated402Drives:
             if node.nmt != pr.NMT_OPERATIONAL:
                 return
             if len(msg.data) < pdo.codec.size:      # CiA 301: not processed, EMCY length error
-                self._send(node.node_id, node.emcy_msg.arbitration_id,
-                           _EMCY.pack(pr.EMCY_PDO_LENGTH, _ERR_REG_PDO_LENGTH))
+                node.emcy(pr.EMCY_PDO_LENGTH, _ERR_REG_PDO_LENGTH)
                 return
             pdo.latched = bytes(msg.data)
+            if pdo is node.rpdo[0]:                 # arms / feeds the RPDO1 deadline monitoring
+                now = self._clock()
+                if node.t_rpdo is None:
+                    node.t_sync = now               # from here a SYNC must apply the RPDOs
+                    node.rearmed()
+                node.t_rpdo = now
         elif cid == self._sync_cob:
             self.on_sync()
         elif cid == pr.COB_NMT:
@@ -437,6 +655,7 @@ class Emulated402Drives:
                 d.reload()
             if command in pr.NMT_TARGET_STATE:
                 d.nmt = pr.NMT_TARGET_STATE[command]
+                d.disarm()                      # monitoring re-armed by the first RPDO1 in the new state
                 d.next_hb = self._clock()       # report the new state with the next heartbeat check, at once
             elif command in (pr.NMT_RESET_NODE, pr.NMT_RESET_COMMUNICATION):
                 d.reset_application() if command == pr.NMT_RESET_NODE else d.reset_communication()
@@ -464,6 +683,7 @@ class Emulated402Drives:
     def on_sync(self) -> None:
         """One SYNC: latch RPDOs, 402 transitions, one plant step, TPDOs (see the module timing)."""
         t0 = time.perf_counter()
+        now = self._clock()
         faults = self.faults if self.faults is not None and not self.faults.idle else None
         u = self._u
         for d in self.nodes:
@@ -472,11 +692,14 @@ class Emulated402Drives:
             d.held.clear()
             if d.nmt == pr.NMT_OPERATIONAL:
                 d.latch()
-            d.advance_state()
+                if d.t_rpdo is not None:
+                    d.t_sync = now
+            d.advance_state(now)
+            d.check_liveness(now)
             if faults is not None:
                 f = faults.take_drive_fault(d.node_id)
                 if f is not None:
-                    d.fault(*f)
+                    d.fault(*f, now)
             u[d.index] = d.torque_command()
         self.plant.step(u)
         angles = self.plant.encoder_angles()

@@ -79,18 +79,16 @@ class Plant:
         return np.array(self._x)
 
     # ------------------------------------------------------------------ stepping
-    def _w(self) -> np.ndarray | None:
-        return None if self.disturbance is None else self.disturbance.sample(self.k)
-
     def external_force(self, terms: tuple | None = None) -> tuple[float, float]:
         """f_ext = M_true(p_k) sigma_a w_a(k) (N) applied during the current period.
 
         ``terms``: the true robot's :meth:`~rtctrl.model.dynamics.Dynamics.terms` at the current state, if known.
         """
-        w = self._w()
-        if w is None:
+        d = self.disturbance
+        if d is None:
             return 0.0, 0.0
-        sa = self.disturbance.cfg.sigma_a
+        w = d.sample(self.k)
+        sa = d.cfg.sigma_a
         if terms is None:
             terms = self.true.terms(*self._x)
         mxx, mxy, myy = terms[:3]
@@ -134,9 +132,10 @@ class Plant:
         """Measured drive angles theta (4,) rad at the current step (noise + quantisation)."""
         p = np.array(self._x[:2])
         theta = self.true.ik(p)
-        w = self._w()
-        if w is not None:
-            theta = theta + self.true.drive_jacobian(p) @ (self.disturbance.cfg.sigma_y * w[2:4])
+        d = self.disturbance
+        if d is not None:
+            w = d.sample(self.k)
+            theta = theta + self.true.drive_jacobian(p) @ (d.cfg.sigma_y * w[2:4])
         if self._enc_noise is not None:
             theta = theta + self._enc_noise
         if self._quantum > 0.0:

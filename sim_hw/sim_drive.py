@@ -5,7 +5,9 @@ applies the torque over the period); ``read()`` returns the plant's encoder
 angles (noise and quantisation included), true drive velocities and applied
 torques. A ``read()`` with no ``write()`` since the previous read lets one
 period elapse with zero torque first (as the CAN master's own SYNC does),
-except the very first read, which samples the plant as built. The statusword
+except the very first read, which samples the plant as built. ``elapse(n)`` (skipped
+deadlines) steps the plant ``n`` periods with the last command held, so the plant's time
+stays the loop's wall time. The statusword
 is emulated (CiA 402 values of :mod:`drivers.canopen402.state402`). The
 backend never faults by itself.
 """
@@ -74,6 +76,10 @@ class SimDriveSet(DriveSet):
     def _write(self, torque: np.ndarray) -> None:
         self.plant.step(torque)
         self._stepped = True
+
+    def _elapse(self, periods: int) -> None:
+        for _ in range(periods):              # the last command held over the skipped periods
+            self.plant.step(self._u)
 
     def _quick_stop(self) -> None:
         self._status(S402.SWITCH_ON_DISABLED)   # quick stop option 2: stopped -> SWITCH ON DISABLED

@@ -15,15 +15,16 @@ DESIGN = {"kind": "ha", "gamma": 1.23, "a": 0.4, "K_x": np.arange(16.0).reshape(
 
 
 def synthetic_records(n: int, *, period: float = 0.002, t0: float = 100.0, seed: int = 0,
-                      skips: bool = True) -> np.ndarray:
+                      skips: bool = True, skip_rate: float = 0.003) -> np.ndarray:
     """n plausible cycle records: an 'S' reference, a noisy tracking error, torques, jittery timing.
 
-    With ``skips`` a few cycles skip 1-3 deadlines (cycle index jumps by 1 + skipped).
+    With ``skips`` a fraction ``skip_rate`` of the cycles skip 1-3 deadlines (cycle index jumps by
+    1 + skipped).
     Some ``sqrt_j`` are NaN and one torque is +inf, to exercise the non-finite path.
     """
     rng = np.random.default_rng(seed)
     rec = new_records(n)
-    skipped = np.where(rng.random(n) < 0.003, rng.integers(1, 4, n), 0) if skips else np.zeros(n, int)
+    skipped = np.where(rng.random(n) < skip_rate, rng.integers(1, 4, n), 0) if skips else np.zeros(n, int)
     skipped[0] = 0
     cycle = np.cumsum(1 + skipped) - 1
     rec["cycle"] = cycle

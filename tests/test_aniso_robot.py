@@ -72,12 +72,12 @@ def test_achieved_norms_recomputed_from_the_stored_gains(designs):
         sf_cl = StateSpace(P.A + P.B_u @ ref.K_x, P.B_w, P.C_z + P.D_zu @ ref.K_x, P.D_zw)
         of_cl = output_feedback_closed_loop(P, of.A_c, of.B_c, of.C_c, of.D_c)
         f_cl = filter_error_system(Pf, flt.H, wgt[:, None] * flt.G)
-        for sys, rec in ((sf_cl, ref.record), (of_cl, of.record), (f_cl, flt.record)):
-            val = criterion(sys, a)
+        for closed, rec in ((sf_cl, ref.record), (of_cl, of.record), (f_cl, flt.record)):
+            val = criterion(closed, a)
             assert val == pytest.approx(rec.achieved, rel=1e-9)
             assert val <= rec.gamma * (1 + 1e-5)
             if kind == "hinf":
-                assert hinf_sweep(sys) == pytest.approx(val, rel=1e-7)
+                assert hinf_sweep(closed) == pytest.approx(val, rel=1e-7)
     # H∞ is the largest and H2 the smallest criterion of the three state feedbacks
     g = {k: designs.reference[k].record.gamma for k in KINDS}
     assert g["h2"] < g["ha"] < g["hinf"]

@@ -59,11 +59,14 @@ def test_command_frames_pack_rpdo1_and_sync():
     out.set_torque(np.array([0.1, -0.05, 0.0123, -0.2]))
     frames = out.pack()
     assert [m.arbitration_id for m in frames] == [0x201, 0x202, 0x203, 0x204]
-    assert [struct.unpack("<Hh", bytes(m.data)) for m in frames] == [(0x0F, 400), (0x0F, -200), (0x0F, 49),
-                                                                      (0x0F, -800)]
+    # controlword, target torque (permille of the rated torque), master cycle counter (+1 per pack)
+    assert [struct.unpack("<HhB", bytes(m.data)) for m in frames] == [(0x0F, 400, 1), (0x0F, -200, 1),
+                                                                       (0x0F, 49, 1), (0x0F, -800, 1)]
     assert out.pack()[0] is frames[0]                    # preallocated, packed in place
     out.zero_torque()
-    assert [struct.unpack("<Hh", bytes(m.data))[1] for m in out.pack()] == [0, 0, 0, 0]
+    assert [struct.unpack("<HhB", bytes(m.data))[1:] for m in out.pack()] == [(0, 3)] * 4
+    out.counter = 255
+    assert {bytes(m.data)[4] for m in out.pack()} == {0}  # u8: wraps around
     assert out.sync.arbitration_id == 0x80 and out.sync.dlc == 0
     nmt = nmt_frame(0x80)
     assert (nmt.arbitration_id, bytes(nmt.data)) == (0x000, bytes([0x80, 0]))
@@ -175,7 +178,7 @@ def test_frame_notices_in_order_and_a_drive_faults_once():
     found = detect(s, np.array([False, False, False, True]), 0.0, True, LIMITS)
     assert found == [
         Finding(0, EV_HEARTBEAT, "node 1 NMT state 4 (not operational)", True),
-        Finding(0, EV_EMCY, "node 1 EMCY error code 0x2310 register 0x03", True),   # EMCY: always reported
+        Finding(0, EV_EMCY, "node 1 EMCY error code 0x2310 register 0x03 (continuous over-current)", True),
         Finding(2, EV_INFO, "node 3 EMCY error reset", False),
     ]                                                   # node 1's statusword fault: already faulted
 

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import struct
+import time
 import uuid
 
 import can
@@ -19,6 +21,7 @@ import pytest
 from drivers.base import DriveState
 from drivers.canopen402 import CiA402DriveSet
 from drivers.canopen402 import objects as ob
+from drivers.canopen402.bus import frame_bits
 from drivers.canopen402.state402 import S402, STATUSWORD
 from rtctrl import config
 from rtctrl.assembly import build_plant
@@ -27,6 +30,7 @@ from sim_hw.emulated402 import Emulated402Drives
 from sim_hw.faults import FaultInjector
 
 TS = 0.002
+RPDO = "<HhB"           # RPDO1: controlword, target torque, master cycle counter (drivers.canopen402.objects)
 
 
 class Clock:
@@ -111,12 +115,20 @@ def test_sdo_configuration_sets_mode_10_and_documented_mapping(rig):
         assert (rp[0].cob_id, tp[0].cob_id) == (0x200 + nid, 0x180 + nid)
         assert rp[0].trans_type == tp[0].trans_type == 1
         store = node.local.data_store          # what the SDO downloads left in the device
-        assert [struct.unpack("<L", store[0x1600][s])[0] for s in (1, 2)] == [0x60400010, 0x60710010]
+        assert [struct.unpack("<L", store[0x1600][s])[0] for s in (1, 2, 3)] == [0x60400010, 0x60710010,
+                                                                                  0x20000008]
         assert [struct.unpack("<L", store[0x1A00][s])[0] for s in (1, 2, 3)] == [0x60410010, 0x60640020,
                                                                                   0x60770010]
         assert struct.unpack("<H", store[0x1017][0])[0] == 100                 # heartbeat ms
         assert struct.unpack("<L", store[0x1006][0])[0] == 2000                # cycle period us
         assert struct.unpack("<H", store[0x6072][0])[0] == 4000                # u_max / rated permille
+        # self-protection: RPDO1 deadline (ms), abort connection = quick stop, liveness limit (SYNCs)
+        assert struct.unpack("<H", store[0x1400][5])[0] == round(r.dcfg.command_timeout * 1000)
+        assert struct.unpack("<h", store[0x6007][0])[0] == 3
+        assert struct.unpack("<B", store[0x2001][0])[0] == r.dcfg.liveness_cycles
+        assert (node.command_timeout, node.abort_option, node.liveness_limit) == (r.dcfg.command_timeout, 3,
+                                                                                  r.dcfg.liveness_cycles)
+        assert node.counter_mapped
         assert node.nmt == 5
 
 
@@ -125,7 +137,7 @@ def test_frames_on_the_bus_match_documented_mapping_byte_for_byte(rig):
     rated, cpr = r.dcfg.rated_torque, r.dcfg.counts_per_rev
     u = np.array([0.1, -0.05, 0.0123, -0.2])
     r.cycle([0.0] * 4)
-    r.frames()
+    before = r.frames()
     r.cycle(u)
     frames = r.frames()
     ids = [m.arbitration_id for m in frames]
@@ -133,10 +145,12 @@ def test_frames_on_the_bus_match_documented_mapping_byte_for_byte(rig):
     assert ids[:5] == [0x201, 0x202, 0x203, 0x204, 0x080]
     assert sorted(ids[5:]) == [0x181, 0x182, 0x183, 0x184]
     assert frames[4].dlc == 0
+    previous = struct.unpack(RPDO, bytes([m for m in before if m.arbitration_id == 0x201][-1].data))[2]
     for i, m in enumerate(frames[:4]):
-        assert m.dlc == 4
-        cw, tq = struct.unpack("<Hh", bytes(m.data))
+        assert m.dlc == struct.calcsize(RPDO) == 5
+        cw, tq, counter = struct.unpack(RPDO, bytes(m.data))
         assert cw == 0x000F and tq == round(u[i] / rated * 1000)
+        assert counter == (previous + 1) % 256            # one master cycle later: the counter moved on
     # The next read returns exactly what the TPDOs carried; the TPDOs carry the plant's state.
     angles = r.plant.encoder_angles()
     applied = r.plant.applied_torque.copy()
@@ -207,7 +221,7 @@ def test_write_clips_to_robot_limit(rig):
     r.frames()
     r.cycle([5.0, -5.0, 0.0, 0.0])
     frames = r.frames()
-    tq = [struct.unpack("<Hh", bytes(m.data))[1] for m in frames[:2]]
+    tq = [struct.unpack(RPDO, bytes(m.data))[1] for m in frames[:2]]
     assert tq == [4000, -4000] and r.plant.applied_torque[0] == 1.0
 
 
@@ -254,7 +268,7 @@ def test_quick_stop_frames_within_one_cycle(rig):
     assert r.drives.state == DriveState.INACTIVE
     now = r.frames()
     assert [m.arbitration_id for m in now] == [0x201, 0x202, 0x203, 0x204]
-    assert all(struct.unpack("<Hh", bytes(m.data)) == (0x0002, 0) for m in now)
+    assert all(struct.unpack(RPDO, bytes(m.data))[:2] == (0x0002, 0) for m in now)
     r.cycle()                               # next cycle: drain, then the SYNC that latches the quick stop
     assert all(r.emu.node(n).state == S402.QUICK_STOP_ACTIVE for n in r.dcfg.node_ids)
     assert not r.plant.applied_torque.any()
@@ -273,7 +287,7 @@ def test_quick_stop_between_read_and_write_sends_sync_at_once(rig):
     r.drives.quick_stop()
     frames = r.frames()
     assert [m.arbitration_id for m in frames[:5]] == [0x201, 0x202, 0x203, 0x204, 0x080]
-    assert all(struct.unpack("<Hh", bytes(m.data)) == (0x0002, 0) for m in frames[:4])
+    assert all(struct.unpack(RPDO, bytes(m.data))[:2] == (0x0002, 0) for m in frames[:4])
     assert r.plant.k == k0 + 1 and not r.plant.applied_torque.any()
 
 
@@ -312,7 +326,7 @@ def test_drive_fault_emcy_detected_next_cycle(rig):
     # The master's own next SYNC carries zero torque for every drive (command dropped on detection).
     r.frames()
     r.cycle()
-    rpdo = [struct.unpack("<Hh", bytes(m.data))[1] for m in r.frames() if 0x201 <= m.arbitration_id <= 0x204]
+    rpdo = [struct.unpack(RPDO, bytes(m.data))[1] for m in r.frames() if 0x201 <= m.arbitration_id <= 0x204]
     assert rpdo == [0, 0, 0, 0]
     # Recovery: fault reset (rising edge of bit 7), EMCY error reset, back to INACTIVE and re-enable.
     r.drives.fault_reset()
@@ -414,13 +428,20 @@ def test_encoder_noise_burst_detected_as_implausible_step(rig):
 def test_bitrate_check_rejects_impossible_period():
     cfg = config.default()
     d = dataclasses.replace(cfg.drives, backend="canopen402")
+    # worst-case bits of one cycle from the frame formula: SYNC, 4 x (RPDO1 + TPDO1), the heartbeats' share
+    rpdo, tpdo = ob.pdo_struct(ob.RPDO1_MAPPING).size, ob.pdo_struct(ob.TPDO1_MAPPING).size
+    assert (rpdo, tpdo) == (5, 8)
+    hb = 4 * 0.002 / d.heartbeat_producer
+    bits = frame_bits(0) + 4 * (frame_bits(rpdo) + frame_bits(tpdo)) + hb * frame_bits(1)
+    assert bits / 1e6 / 0.001 > d.bus_load_max            # ~1 ms of frames: a 1 ms period cannot carry them
     with pytest.raises(BusConfigError) as exc:
-        CiA402DriveSet(d, period=0.001, torque_limit=1.0)          # 975 bits / 1 ms = 97.5 % > 60 %
+        CiA402DriveSet(d, period=0.001, torque_limit=1.0)
     assert "loop.period" in str(exc.value) and "drives.bitrate" in str(exc.value)
     with pytest.raises(BusConfigError):
         CiA402DriveSet(dataclasses.replace(d, bitrate=250_000), period=0.002, torque_limit=1.0)
     ok = CiA402DriveSet(d, period=0.002, torque_limit=1.0)
-    assert 0.48 < ok.budget.load < 0.6 and ok.budget.frames == pytest.approx(9.08)
+    assert ok.budget.bits == pytest.approx(bits) and ok.budget.frames == pytest.approx(9 + hb)
+    assert ok.budget.load == pytest.approx(bits / 1e6 / 0.002) and ok.budget.load < d.bus_load_max
 
 
 def test_rated_torque_mismatch_is_a_config_error(rig):
@@ -448,3 +469,168 @@ def test_activate_fails_cleanly_on_faulted_drive(rig):
     with pytest.raises(DriveFaultError) as exc:
         r.drives.activate()
     assert "EMCY" in str(exc.value) and r.drives.state == DriveState.INACTIVE
+
+
+# ----------------------------------------------------------------------------- drive-side self-protection
+EMCY = "<HBH3x"         # error code, error register, statusword after the reaction (manufacturer bytes 3-4)
+SOD = STATUSWORD[S402.SWITCH_ON_DISABLED]
+
+
+def _emcys(frames):
+    return {m.arbitration_id - 0x80: struct.unpack(EMCY, bytes(m.data)) for m in frames
+            if 0x81 <= m.arbitration_id <= 0x84}
+
+
+def _running(r, cycles=5):
+    """Enabled drives after a few cycles of torque; returns the own-clock time of the last RPDO / SYNC."""
+    for _ in range(cycles):
+        r.cycle([0.05] * 4)
+    r.frames()
+    return r.clock.t            # inline: the drives received the last write's RPDOs and SYNC at this time
+
+
+def test_rpdo_timeout_quick_stops_the_drives_by_themselves(rig):
+    """No RPDO within the RPDO1 event timer (drives.command_timeout) while OPERATION ENABLED: each drive
+    quick-stops (0x6007 = 3), ends in SWITCH ON DISABLED (0x605A = 2), zero torque, EMCY 0x8250.
+    Inline emulation checks its timers when polled: the test polls as a silent master's drives would."""
+    r = rig().up()
+    t_last = _running(r)
+    timeout = r.dcfg.command_timeout
+    r.clock.t = t_last + timeout - 1e-6
+    r.emu.poll()
+    assert not _emcys(r.frames()) and all(r.emu.node(n).state == S402.OPERATION_ENABLED for n in r.dcfg.node_ids)
+    r.clock.t = t_last + timeout + 1e-6
+    r.emu.poll()
+    emcy = _emcys(r.frames())
+    assert emcy == {n: (0x8250, 0x11, SOD) for n in r.dcfg.node_ids}
+    for n in r.dcfg.node_ids:
+        d = r.emu.node(n)
+        assert d.state == S402.SWITCH_ON_DISABLED and d.torque_command() == 0.0 and d.error_code == 0x8250
+    assert [(nid, code) for _t, nid, code, _ in r.emu.reactions] == [(n, 0x8250) for n in r.dcfg.node_ids]
+    r.emu.poll()
+    assert not _emcys(r.frames())                          # one reaction: monitoring disarmed until an RPDO
+    # the master learns it from the EMCYs at its next read, and can bring the drives back
+    r.cycle()
+    assert r.drives.state == DriveState.FAULT
+    assert any("0x8250" in text and "RPDO timeout" in text for _t, code, text in r.drives.events if code == "emcy")
+    r.drives.fault_reset()
+    r.drives.activate()
+    assert all(r.emu.node(n).state == S402.OPERATION_ENABLED and r.emu.node(n).error_code == 0
+               for n in r.dcfg.node_ids)
+    assert set(_emcys(r.frames()).values()) == {(0, 0, STATUSWORD[S402.READY_TO_SWITCH_ON])}   # error reset
+    r.cycle([0.05] * 4)
+    assert r.drives.state == DriveState.ACTIVE
+
+
+def test_sync_timeout_while_rpdos_still_arrive(rig):
+    """RPDOs without SYNC are never applied (synchronous RPDO): the drives react with EMCY 0x8100."""
+    r = rig().up()
+    t_last = _running(r)
+    counter = r.drives._out.counter
+    while r.clock.t < t_last + r.dcfg.command_timeout:
+        r.clock.t += TS
+        counter = (counter + 1) % 256
+        for n in r.dcfg.node_ids:
+            r.listener.send(can.Message(arbitration_id=0x200 + n, data=struct.pack(RPDO, 0x0F, 200, counter),
+                                        is_extended_id=False))
+        r.emu.poll()
+        if r.clock.t < t_last + r.dcfg.command_timeout:
+            assert not _emcys(r.frames())
+    emcy = _emcys(r.frames())
+    assert emcy == {n: (0x8100, 0x11, SOD) for n in r.dcfg.node_ids}
+    assert r.plant.applied_torque.tolist() == [0.05] * 4       # the last applied torque: no SYNC, no plant step
+
+
+@pytest.mark.parametrize("changing", [False, True])
+def test_stuck_master_cycle_counter_quick_stops_after_liveness_cycles(rig, changing):
+    """A SYNC producer running on while the master's cycles stop: RPDOs repeat with the same counter
+    (0x2000). liveness_cycles consecutive SYNCs with an unchanged counter -> quick stop + EMCY 0xFF01."""
+    r = rig().up()
+    _running(r)
+    counter = r.drives._out.counter
+    limit = r.dcfg.liveness_cycles
+    torques = []
+    for k in range(1, 3 * limit):
+        r.clock.t += TS
+        if changing:
+            counter = (counter + 1) % 256
+        for n in r.dcfg.node_ids:
+            r.listener.send(can.Message(arbitration_id=0x200 + n, data=struct.pack(RPDO, 0x0F, 200, counter),
+                                        is_extended_id=False))
+        r.listener.send(can.Message(arbitration_id=0x80, data=b"", is_extended_id=False))
+        r.emu.poll()
+        torques.append(r.plant.applied_torque[0])
+        emcy = _emcys(r.frames())
+        if changing or k < limit:
+            assert not emcy and r.emu.node(1).state == S402.OPERATION_ENABLED
+        elif k == limit:
+            assert emcy == {n: (0xFF01, 0x11, SOD) for n in r.dcfg.node_ids}
+            assert all(r.emu.node(n).state == S402.SWITCH_ON_DISABLED for n in r.dcfg.node_ids)
+    if changing:
+        assert torques == [0.05] * len(torques)
+    else:                       # torque off from the SYNC that trips the limit
+        assert torques[:limit - 1] == [0.05] * (limit - 1) and not any(torques[limit - 1:])
+
+
+@pytest.mark.parametrize("option, state", [(0, S402.OPERATION_ENABLED), (1, S402.FAULT),
+                                           (2, S402.SWITCH_ON_DISABLED), (3, S402.SWITCH_ON_DISABLED)])
+def test_abort_connection_option_code_selects_the_reaction(rig, option, state):
+    r = rig().up()
+    for n in r.dcfg.node_ids:
+        d = r.emu.node(n)
+        d.local.set_data(ob.ABORT_CONNECTION, 0, struct.pack("<h", option))
+        d.reload()
+        assert d.abort_option == option
+    t_last = _running(r)
+    r.clock.t = t_last + r.dcfg.command_timeout + 1e-6
+    r.emu.poll()                                   # RPDO timeout: every option reports it
+    assert {code for code, _reg, _sw in _emcys(r.frames()).values()} == {0x8250}
+    r.clock.t += 1.5 * TS
+    r.emu.poll()                                   # option 1: the fault reaction ends one cycle period later
+    assert all(r.emu.node(n).state == state for n in r.dcfg.node_ids)
+    if option == 0:                                # still enabled: the next RPDO ends the error
+        r.listener.send(can.Message(arbitration_id=0x201, data=struct.pack(RPDO, 0x0F, 0, 7), is_extended_id=False))
+        r.emu.poll()
+        assert _emcys(r.frames()) == {1: (0, 0, STATUSWORD[S402.OPERATION_ENABLED])}
+        assert r.emu.node(1).error_code == 0 and r.emu.node(2).error_code == 0x8250
+
+
+def test_drive_timeouts_in_thread_mode_run_on_their_own_clock():
+    """Emulated drives served by their own thread (real clock): the master stops cycling and the drives
+    quick-stop within drives.command_timeout + one period of the last RPDO each received (bus timestamps).
+    As root the thread runs SCHED_FIFO, as a drive's firmware is hard real-time; otherwise the bound
+    allows the host's scheduling latency (a few periods on this shared machine)."""
+    priority = 20 if os.geteuid() == 0 else 0
+    slack = TS if priority else 5 * TS
+    cfg = config.default()
+    channel = f"m-{uuid.uuid4().hex}"
+    dcfg = dataclasses.replace(cfg.drives, backend="canopen402", channel=channel, read_timeout=0.2)
+    cfg = dataclasses.replace(cfg, drives=dcfg, disturbance=dataclasses.replace(cfg.disturbance, enabled=False))
+    listener = can.Bus(interface="virtual", channel=channel)
+    emu = Emulated402Drives(build_plant(cfg), channel=channel, node_ids=dcfg.node_ids,
+                            rated_torque=dcfg.rated_torque, counts_per_rev=dcfg.counts_per_rev,
+                            heartbeat=dcfg.heartbeat_producer)
+    emu.start(priority)
+    drives = CiA402DriveSet(dcfg, period=TS, torque_limit=cfg.robot.u_max, owned=(emu,))
+    try:
+        drives.configure()
+        drives.activate()
+        for _ in range(20):
+            drives.read()
+            drives.write(np.zeros(4))
+        # the master falls silent here (a stalled control loop)
+        end = time.monotonic() + 5.0
+        while len(emu.reactions) < 4:
+            assert time.monotonic() < end, "the drives did not react"
+            time.sleep(0.005)
+        frames = []
+        while (msg := listener.recv(0.0)) is not None:
+            frames.append(msg)
+    finally:
+        drives.shutdown()
+        listener.shutdown()
+    for n in dcfg.node_ids:
+        last = max(m.timestamp for m in frames if m.arbitration_id == 0x200 + n)
+        emcy = [m for m in frames if m.arbitration_id == 0x80 + n]
+        assert len(emcy) == 1 and struct.unpack(EMCY, bytes(emcy[0].data)) == (0x8250, 0x11, SOD)
+        assert dcfg.command_timeout <= emcy[0].timestamp - last <= dcfg.command_timeout + slack

@@ -178,3 +178,44 @@ def test_dropped_sync_drops_every_tpdo_of_the_node():
             assert sync_and_collect() == [0x181, 0x281]
         finally:
             bus.shutdown()
+
+
+def test_basenode402_enables_emulated_drive_by_sdo_alone(tmp_path):
+    """No SYNC and no PDO: canopen's BaseNode402 writes the controlword and reads the statusword by SDO
+    (its fallback without a PDO configuration); the emulated drive follows each controlword at once,
+    as a real drive does, and ends a quick stop (0x605A = 2) by its own clock."""
+    channel = f"tp-{uuid.uuid4().hex}"
+    eds = ob.export_eds(tmp_path / "rtctrl_drive.eds", 1, rated_torque=RATED, counts_per_rev=CPR)
+    with Emulated402Drives(_plant(), channel=channel, rated_torque=RATED, counts_per_rev=CPR) as emu:
+        emu.start()
+        net = canopen.Network()
+        net.connect(interface="virtual", channel=channel)
+        try:
+            node = canopen.BaseNode402(1, str(eds))
+            net.add_node(node)
+            node.nmt.wait_for_heartbeat(2.0)
+            assert node.nmt.state == "PRE-OPERATIONAL"          # SDO only: no PDO is exchanged
+            node.op_mode = "CYCLIC SYNCHRONOUS TORQUE"          # 0x6060 by SDO, 0x6061 read back by SDO
+            node.state = "OPERATION ENABLED"                    # transitions 2, 3, 4 by SDO
+            assert node.state == "OPERATION ENABLED"
+            assert emu.node(1).state == S402.OPERATION_ENABLED and emu.sync_count == 0
+            assert node.sdo[ob.STATUSWORD].raw & 0x6F == 0x27
+            node.state = "SWITCH ON DISABLED"
+            assert emu.node(1).state == S402.SWITCH_ON_DISABLED
+            node.state = "OPERATION ENABLED"
+            node.sdo[ob.CONTROLWORD].raw = 0x0002               # quick stop (11) ...
+            _wait(lambda: node.sdo[ob.STATUSWORD].raw & 0x4F == 0x40, what="SWITCH ON DISABLED (12)")
+            assert emu.sync_count == 0
+        finally:
+            net.disconnect()
+
+
+def test_eds_documents_the_self_protection_objects(tmp_path):
+    """canopen's EDS import reads back the liveness objects, the RPDO1 event timer and 0x6007."""
+    eds = ob.export_eds(tmp_path / "rtctrl_drive.eds", 1)
+    od = canopen.import_od(str(eds), 1)
+    counter = od[ob.MASTER_COUNTER]
+    assert counter.pdo_mappable and counter.data_type == canopen.objectdictionary.UNSIGNED8
+    assert od[ob.LIVENESS_LIMIT].default == 0 and od[ob.ABORT_CONNECTION].default == 1
+    assert od[ob.RPDO_COMM][ob.PDO_EVENT_TIMER].name == "Event timer"
+    assert od[ob.RPDO_COMM][0].default == ob.PDO_EVENT_TIMER

@@ -82,7 +82,8 @@ BAD = [
     (["loop.period=0"], "loop.period", "> 0"),
     (["loop.period=-0.002"], "loop.period", "> 0"),
     (["loop.overrun=sometimes"], "loop.overrun", "one of"),
-    (["loop.max_consecutive_misses=1.5"], "loop.max_consecutive_misses", "integer"),
+    (["loop.stale_limit=1.5"], "loop.stale_limit", "integer"),
+    (["loop.max_command_age=0.001"], "loop.max_command_age", "2 periods"),
     (["controller.kind=pid"], "controller.kind", "one of"),
     (["controller.horizon=0"], "controller.horizon", "horizon"),
     (["trajectory.amp_x=0.2"], "trajectory", "workspace"),
@@ -153,7 +154,7 @@ def test_hostile_files_are_refused_with_one_line(tmp_path):
                         b"c: [*b, *b, *b, *b, *b, *b, *b, *b]\n", "aliases"),
         "dupkey.yaml": (b"robot:\n  l1: 0.25\n  l1: 0.3\n", "duplicate key 'l1'"),
         "dupsection.yaml": (b"loop:\n  period: 0.002\nrobot: {}\nloop:\n  spin: 0.0001\n", "duplicate key 'loop'"),
-        "bigint.yaml": (b"loop:\n  max_consecutive_misses: " + b"9" * 5000 + b"\n", "invalid YAML"),
+        "bigint.yaml": (b"loop:\n  stale_limit: " + b"9" * 5000 + b"\n", "invalid YAML"),
         "huge.yaml": (b"# " + b"x" * (config.MAX_FILE_BYTES + 10) + b"\n", "bytes, more than"),
     }
     for name, (data, word) in cases.items():

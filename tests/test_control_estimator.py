@@ -6,11 +6,10 @@ import pytest
 from scipy.linalg import solve_discrete_lyapunov
 
 from control_fixtures import centre_plant, classical_gains, config, real_design, simulate
-from drivers.base import Feedback
 from rtctrl.aniso.classical import kalman
 from rtctrl.control.controllers import C_POS
 from rtctrl.control.estimator import Estimator
-from rtctrl.control.factory import filtered_state_gain, make_controller
+from rtctrl.control.factory import filtered_state_gain
 from rtctrl.errors import ControlError
 from rtctrl.model import Robot
 from rtctrl.model.trajectory import Reference

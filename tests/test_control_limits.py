@@ -104,7 +104,7 @@ def test_saturate_strategy_and_budget_overrun_fall_back_to_direction_preserving(
             u0 = u.copy()
             status, _ = TorqueLimiter(0.1, strategy, iters).limit_first_move(pb, u, None, sj)
             assert np.abs(u).max() <= 0.1 * (1 + 1e-12)
-            if status == SolverStatus.FALLBACK:
+            if status == SolverStatus.SATURATED:
                 seen[strategy] += 1
                 assert np.abs(u).max() == pytest.approx(0.1)
                 np.testing.assert_allclose(u / np.linalg.norm(u), u0 / np.linalg.norm(u0), rtol=1e-12)

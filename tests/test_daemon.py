@@ -20,10 +20,14 @@ import pytest
 from rtctrl import config
 
 ROOT = Path(__file__).resolve().parents[1]
-# The miss limit is lifted where timing is not the subject: this shared VM stalls for tens of ms at times
-# (the miss rule itself is tested deterministically on the simulated clock, test_loop_scheduler.py).
-SHORT = ["trajectory.t_start=0.1", "trajectory.duration=1.0", "trajectory.t_end=1.3",
-         "loop.max_consecutive_misses=1000000", "recording.enabled=false", "telemetry.enabled=false"]
+# The timing limits are lifted where timing is not the subject: this shared VM stalls for tens of ms
+# at times (the command-age rule itself is tested deterministically on the simulated clock,
+# test_loop_scheduler.py, and with real stalls below).
+LIFTED = ["loop.max_command_age=1.0", "drives.command_timeout=2.0", "loop.gate_seconds=0.2", "loop.allow_degraded=true",
+          "loop.overrun=catch_up",     # every deadline executed: the stepped plants replay exactly
+          "controller.anytime=false"]  # the MPC always solves: the same law whatever the machine's load
+SHORT = ["trajectory.t_start=0.1", "trajectory.duration=1.0", "trajectory.t_end=1.3", *LIFTED,
+         "recording.enabled=false", "telemetry.enabled=false"]
 CT = "controller.kind=computed_torque"
 HIL = str(ROOT / "config" / "hil-virtual.yaml")
 DEFAULT = str(ROOT / "config" / "default.yaml")
@@ -75,12 +79,11 @@ def test_hil_run_completes_the_trajectory_and_tracks_like_the_sim_backend(tmp_pa
     assert s["tracking_rms"] < 0.01
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT])
 def test_a_signal_during_motion_ends_disabled_with_zero_torque_and_exit_0(tmp_path, sig):
     long = [*SHORT, "trajectory.duration=20", "trajectory.t_end=25", CT]
     proc = _start(_cmd(HIL, tmp_path / "s.json", sets=long))
-    line = proc.stdout.readline()                 # printed once the drives are enabled
-    assert "drives enabled" in line, line + proc.stderr.read()
+    _running(proc)                                # printed once the drives are enabled
     time.sleep(1.0)                               # motion starts at 0.1 s of loop time
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=30)
@@ -94,6 +97,16 @@ def test_a_signal_during_motion_ends_disabled_with_zero_torque_and_exit_0(tmp_pa
     assert len(stops) == 1 and stops[0]["text"] == f"signal {sig.name}"
 
 
+def test_a_recording_folder_that_cannot_be_made_is_one_config_line(tmp_path):
+    (tmp_path / "file").write_text("")
+    sets = [s for s in SHORT if not s.startswith("recording.")] + [f"recording.folder={tmp_path / 'file' / 'sub'}"]
+    proc = _start(_cmd(DEFAULT, tmp_path / "x.json", sets=sets))
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rtctrl: config error: recording.folder: cannot create"), err
+
+
 def test_a_fatal_fault_exits_non_zero_with_one_clear_line(tmp_path):
     # no emulated drives on the bus: nobody answers the boot-up wait
     proc = _start(_cmd(HIL, tmp_path / "f.json", "--set", "drives.emulate=none", "--set", "drives.boot_timeout=0.3",
@@ -105,17 +118,89 @@ def test_a_fatal_fault_exits_non_zero_with_one_clear_line(tmp_path):
     assert not (tmp_path / "f.json").exists()
 
 
-def test_a_safety_stop_exits_3_with_one_line_and_the_drives_stopped(tmp_path):
-    # a 10 us period no Python cycle can keep: the first miss trips (max_consecutive_misses = 1)
-    proc = _start(_cmd(DEFAULT, tmp_path / "m.json", "--set", "loop.period=0.00001", "--set", "loop.spin=0",
-                       "--set", "loop.max_consecutive_misses=1", sets=[*SHORT, CT]))
-    out, err = proc.communicate(timeout=60)
+def _running(proc: subprocess.Popen) -> None:
+    """Wait (on the daemon's own output, generous bound) until its loop runs."""
+    end = time.monotonic() + 90
+    for line in proc.stdout:
+        if "loop running" in line:
+            return
+        assert time.monotonic() < end, line
+    raise AssertionError(f"the daemon ended before its loop ran: {proc.stderr.read()}")
+
+
+def _pause(proc: subprocess.Popen, seconds: float) -> None:
+    """Stop the daemon (SIGSTOP) for ``seconds`` of wall time, a while into its loop: the
+    stimulus, not a wait (the 'loop running' line comes just before the first cycle)."""
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        proc.send_signal(signal.SIGCONT)
+
+
+STALL = ["trajectory.t_start=0.1", "trajectory.duration=1.0", "trajectory.t_end=1.3", "loop.gate_seconds=0.2",
+         "loop.allow_degraded=true", "recording.enabled=false", "telemetry.enabled=false", CT]
+
+
+def test_a_stall_beyond_the_command_age_limit_is_a_safety_stop_exit_3_with_one_line(tmp_path):
+    proc = _start(_cmd(DEFAULT, tmp_path / "m.json", "--duration", "20", "--set", "loop.max_command_age=0.2",
+                       sets=STALL))
+    try:
+        _running(proc)
+        _pause(proc, 0.6)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
     assert proc.returncode == 3, err
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("rtctrl: safety stop: deadline_misses at cycle 0")
+    assert len(lines) == 1 and lines[0].startswith("rtctrl: safety stop: command_age at cycle "), err
+    age_ms = float(lines[0].split("command age ")[1].split(" ms")[0])
+    assert age_ms >= 600 and "> 200 ms (loop stalled)" in lines[0]
     s = json.loads((tmp_path / "m.json").read_text())
-    assert s["reason"] == "safety" and s["safety_name"] == "deadline_misses" and s["cycles"] == 1
+    assert s["reason"] == "safety" and s["safety_name"] == "command_age"
     assert s["final"]["state"] == "INACTIVE" and s["final"]["torque"] == [0.0] * 4
+
+
+def test_a_stall_within_the_command_age_limit_is_one_recorded_event(tmp_path):
+    proc = _start(_cmd(DEFAULT, tmp_path / "e.json", "--duration", "3", "--set", "loop.max_command_age=0.5",
+                       sets=STALL))
+    try:
+        _running(proc)
+        _pause(proc, 0.03)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    s = json.loads((tmp_path / "e.json").read_text())
+    stalls = [e for e in s["events"] if e["kind"] == "stall"]
+    assert s["reason"] == "completed" and s["stalls"] == len(stalls) >= 1
+    assert max(e["data"]["gap_s"] for e in stalls) >= 0.03 and s["stall_max"] >= 0.03
+    assert s["stats"]["skipped"] >= 10                     # time-true: the stalled deadlines were skipped
+
+
+def test_the_start_up_gate_refuses_an_impossible_period_with_one_line(tmp_path):
+    sets = [x for x in STALL if not x.startswith("loop.allow_degraded")]
+    proc = _start(_cmd(DEFAULT, tmp_path / "g.json", "--set", "loop.period=0.00001", "--set", "loop.spin=0",
+                       "--set", "loop.max_command_age=1.0", sets=sets))
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 1, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rtctrl: error: the platform cannot hold loop.period = 0.01 ms")
+    assert "loop.allow_degraded=true" in lines[0] and "drives enabled" not in out
+    # allow_degraded overrides it: the run goes on, and the certificate says what the gate found
+    # (catch_up: with skip, the sim plant would be stepped through ~100 skipped 10 us periods per cycle,
+    # more than real time: a plant that cannot be simulated at that period)
+    proc = _start(_cmd(DEFAULT, tmp_path / "g.json", "--duration", "0.05", "--set", "loop.period=0.00001",
+                       "--set", "loop.spin=0", "--set", "loop.max_command_age=1.0", "--set", "loop.overrun=catch_up",
+                       sets=STALL))
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    s = json.loads((tmp_path / "g.json").read_text())
+    assert s["certificate"]["holds"] is False and "median work" in s["certificate"]["verdict"]
+    assert "timing certificate: median work" in out
 
 
 def test_record_goes_through_the_sidecar_and_matches_the_live_statistics(tmp_path):
@@ -150,20 +235,90 @@ def _catches(pid: int, sig: signal.Signals) -> bool:
     return bool(mask >> (sig - 1) & 1)
 
 
-def test_a_signal_during_the_set_up_never_enables_the_drives(tmp_path):
-    # a fresh design cache: the SDP designs take seconds, the SIGTERM comes while they run
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_a_signal_during_the_set_up_never_enables_the_drives(tmp_path, sig):
+    # a fresh design cache: the SDP designs take seconds, the signal comes while they run
     sets = [*SHORT, f"design.cache_dir={tmp_path / 'cache'}"]
     proc = _start(_cmd(DEFAULT, tmp_path / "s.json", sets=sets))
     try:
         end = time.monotonic() + 60
-        while not _catches(proc.pid, signal.SIGTERM):    # the daemon's own handler is in place
+        while not _catches(proc.pid, signal.SIGQUIT):    # the daemon's own handlers are in place (the last)
             assert proc.poll() is None and time.monotonic() < end, proc.stderr.read()
             time.sleep(0.01)
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
-    assert "signal SIGTERM before the loop started: drives not enabled" in out
+    assert f"signal {sig.name} before the loop started: drives not enabled" in out
     assert "drives enabled" not in out and not (tmp_path / "s.json").exists()
+
+
+def test_a_signal_during_the_start_up_gate_never_enables_the_drives(tmp_path):
+    sets = [x for x in STALL if not x.startswith("loop.gate_seconds")] + ["loop.gate_seconds=20"]
+    proc = _start(_cmd(DEFAULT, tmp_path / "g.json", sets=sets))
+    try:
+        end = time.monotonic() + 90
+        for line in proc.stdout:                        # printed when the gate begins
+            if "start-up gate 20 s" in line:
+                break
+            assert time.monotonic() < end, line
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "drives enabled" not in out and "loop running" not in out
+    s = json.loads((tmp_path / "g.json").read_text())
+    assert s["reason"] == "stopped" and s["cycles"] == 0 and s["stop_reason"] == "signal SIGINT"
+    assert s["final"]["state"] == "INACTIVE"
+
+
+def test_a_closed_terminal_sighup_to_the_whole_group_stops_cleanly_and_keeps_the_recording(tmp_path):
+    from rtctrl.recording import read_recording
+
+    mcap = tmp_path / "hup.mcap"
+    sets = [s for s in STALL if not s.startswith("recording.")]
+    cmd = _cmd(DEFAULT, tmp_path / "h.json", "--duration", "20", "--record", str(mcap), sets=sets)
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)            # its own group, as a login shell's job
+    try:
+        _running(proc)
+        time.sleep(0.3)                                        # mid-run (the stimulus, not a wait)
+        os.killpg(proc.pid, signal.SIGHUP)                     # the terminal closed: the whole group
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, err
+    s = json.loads((tmp_path / "h.json").read_text())
+    assert s["reason"] == "stopped" and s["stop_reason"] == "signal SIGHUP"
+    assert s["sidecar"]["ok"] and s["sidecar"]["restarts"] == 0
+    rec = read_recording(mcap)                                 # complete: footer, every cycle
+    assert len(rec.cycles) == s["cycles"] > 0
+
+
+def test_a_full_disk_stops_only_the_recorder_and_the_run_exits_4(tmp_path):
+    """A recording on a 64 kB tmpfs fills it: the loop runs on to its end (the drives never
+    noticed), but the daemon does not claim success: exit 4 with one line naming the loss."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    mnt = tmp_path / "tiny"
+    mnt.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True,
+                          text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    try:
+        sets = [s for s in STALL if not s.startswith("recording.")]
+        proc = _start(_cmd(DEFAULT, tmp_path / "d.json", "--duration", "3", "--record", str(mnt / "full.mcap"),
+                           sets=sets))
+        out, err = proc.communicate(timeout=90)
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+    assert proc.returncode == 4, out + err
+    s = json.loads((tmp_path / "d.json").read_text())
+    assert s["reason"] == "completed" and s["sidecar"]["data_lost"] and "recorder" in s["sidecar"]["failures"]
+    assert err.strip().splitlines()[-1].startswith("rtctrl: run ended with data_lost")

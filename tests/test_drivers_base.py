@@ -114,6 +114,33 @@ def test_registry_and_config_errors():
         assert exc.value.key == key, override
 
 
+def test_drive_side_timeout_settings_and_their_cross_checks():
+    from drivers.settings import DrivesConfig, check_timeouts
+
+    for override, key in (("drives.command_timeout=0", "drives.command_timeout"),
+                          ("drives.command_timeout=0.0004", "drives.command_timeout"),   # < 1 ms: 0x1400 sub 5
+                          ("drives.command_timeout=70", "drives.command_timeout"),       # > u16 ms
+                          ("drives.liveness_cycles=0", "drives.liveness_cycles"),
+                          ("drives.liveness_cycles=256", "drives.liveness_cycles")):
+        with pytest.raises(ConfigError) as exc:
+            config.load(None, [override])
+        assert exc.value.key == key, override
+    d = DrivesConfig(backend="canopen402")
+    assert (d.command_timeout, d.liveness_cycles) == (0.2, 3)
+    loop = config.default().loop
+    check_timeouts(d, loop.period, loop.max_command_age)   # the defaults agree
+    with pytest.raises(ConfigError) as exc:
+        check_timeouts(d, 0.1, 0.01)                        # 0.2 s is 2 periods: one late cycle would stop
+    assert exc.value.key == "drives.command_timeout" and "2 x loop.period" in str(exc.value)
+    with pytest.raises(ConfigError) as exc:
+        check_timeouts(d, 0.002, 0.2)                       # the loop's own rule must act first
+    assert exc.value.key == "drives.command_timeout" and "loop.max_command_age" in str(exc.value)
+    check_timeouts(dataclasses.replace(d, command_timeout=0.1004), 0.002, 0.0999)   # sent as 100 ms
+    with pytest.raises(ConfigError):
+        check_timeouts(dataclasses.replace(d, command_timeout=0.1004), 0.002, 0.1002)
+    check_timeouts(dataclasses.replace(d, backend="sim"), 0.05, 1.0)                # no CAN drives: no rule
+
+
 # ----------------------------------------------------------------------------- 402 state machine
 def test_402_enable_path_and_commands_agree_between_master_and_device():
     """Following the master's command from each state reaches OPERATION ENABLED on the device side."""
@@ -183,12 +210,18 @@ def test_frame_bits_bound_real_frames():
 
 
 def test_cycle_budget_counts_the_documented_frames():
-    b = cycle_budget(0.002, 1_000_000, 4, 4, 8, 0.1)
+    from drivers.canopen402 import objects as ob
+
+    # the documented mapping: RPDO1 = controlword, target torque, master cycle counter; TPDO1 = 8 bytes
+    rpdo, tpdo = ob.pdo_struct(ob.RPDO1_MAPPING).size, ob.pdo_struct(ob.TPDO1_MAPPING).size
+    assert (rpdo, tpdo) == (2 + 2 + 1, 2 + 4 + 2)
+    b = cycle_budget(0.002, 1_000_000, 4, rpdo, tpdo, 0.1)
     assert b.frames == pytest.approx(1 + 4 + 4 + 4 * 0.002 / 0.1)
-    assert b.bits == pytest.approx(55 + 4 * 95 + 4 * 135 + 0.08 * 65)
+    assert b.bits == pytest.approx(frame_bits(0) + 4 * frame_bits(rpdo) + 4 * frame_bits(tpdo)
+                                   + 0.08 * frame_bits(1))
     assert b.load == pytest.approx(b.bits / 1e6 / 0.002)
-    # At 1 Mbit/s the 9 frames need ~0.98 ms: a 1 ms period cannot carry them.
-    assert cycle_budget(0.001, 1_000_000, 4, 4, 8, 0.1).load > 0.95
+    # At 1 Mbit/s the 9 frames need ~1 ms: a 1 ms period cannot carry them.
+    assert cycle_budget(0.001, 1_000_000, 4, rpdo, tpdo, 0.1).load > 0.95
     # The whole-config check: only for canopen402, naming both keys.
     assert check_config(config.default().drives, 0.001) is None
     assert check_config(config.load(None, ["drives.backend=canopen402"]).drives, 0.002).bits == pytest.approx(b.bits)

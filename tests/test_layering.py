@@ -49,7 +49,7 @@ ROOTS = ("rtctrl", "drivers", "sim_hw")
 #: the package ``a.b`` and everything below it. The longest matching entry wins.
 LAYERS: dict[str, tuple[str, ...]] = {
     "vocabulary": ("rtctrl", "rtctrl.errors", "rtctrl.schema", "rtctrl.record", "rtctrl.command_rules",
-                   "rtctrl.protocols", "rtctrl.lazy", "rtctrl.metrics"),
+                   "rtctrl.protocols", "rtctrl.lazy", "rtctrl.metrics", "rtctrl.budget"),
     "model":      ("rtctrl.model.*",),
     "drivers":    ("drivers.*",),
     "sim_hw":     ("sim_hw.*",),

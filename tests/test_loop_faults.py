@@ -44,6 +44,9 @@ class Arming:
     def reset(self, theta0, t0):
         self.inner.reset(theta0, t0)
 
+    def elapse(self, periods):
+        self.inner.elapse(periods)
+
     def update(self, k, fb, rec):
         if k == AT:
             self.marker.send(can.Message(arbitration_id=MARK, data=b"", is_extended_id=False))

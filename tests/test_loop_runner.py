@@ -48,6 +48,9 @@ class Wrapped:
     def reset(self, theta0, t0):
         self.inner.reset(theta0, t0)
 
+    def elapse(self, periods):
+        self.inner.elapse(periods)
+
     def update(self, k, fb, rec):
         u = self.inner.update(k, fb, rec)
         if k >= self.at:
@@ -57,7 +60,7 @@ class Wrapped:
 
 def test_simulated_and_real_clock_give_the_same_control_trajectory():
     # catch_up keeps k = cycle count on a noisy machine; the miss limit is out of the way
-    cfg = _cfg("loop.overrun=catch_up", "loop.max_consecutive_misses=1000000")
+    cfg = _cfg("loop.overrun=catch_up", "loop.max_command_age=1.0", "loop.gate_seconds=0")
     sim, s_sim, _ = _run(cfg)
     real, s_real, _ = _run(cfg, clock=MonotonicClock(cfg.loop.spin))
     a, b = s_sim.records, s_real.records
@@ -168,6 +171,8 @@ class Mailbox:
         self.pending = {k: Command(i + 1, v) for i, (k, v) in enumerate(verbs_at.items())}
         self.polls = 0
         self.replies = []
+        self.lost = False
+        self.lost_since = None
 
     def poll_command(self):
         cmd = self.pending.pop(self.polls, None)
@@ -283,3 +288,154 @@ def test_run_length_takes_the_duration_then_loop_duration_then_the_trajectory_en
     assert run_length(cfg, 2.1) == 2.1 and run_cycles(cfg, 2.1) == 1050
     cfg = _cfg("loop.duration=0.3")
     assert run_length(cfg) == 0.3 and run_length(cfg, 0.7) == 0.7 and run_cycles(cfg) == 150
+
+
+class Busy:
+    """The real controller, made ``extra`` s slower per update by spinning on the real clock."""
+
+    def __init__(self, inner, extra: float):
+        self.inner, self.extra, self.kind = inner, extra, inner.kind
+
+    def reset(self, theta0, t0):
+        self.inner.reset(theta0, t0)
+
+    def elapse(self, periods):
+        self.inner.elapse(periods)
+
+    def update(self, k, fb, rec):
+        import time
+
+        end = time.monotonic() + self.extra
+        while time.monotonic() < end:
+            pass
+        return self.inner.update(k, fb, rec)
+
+
+def test_the_start_up_gate_refuses_a_period_the_platform_cannot_hold():
+    from rtctrl.errors import TimingError
+
+    cfg = _cfg("loop.gate_seconds=0.05")
+    parts = Assembly(cfg)
+    drives = parts.drives()
+    try:
+        with pytest.raises(TimingError, match=r"cannot hold loop.period = 2 ms: median work .* loop.allow_degraded"):
+            parts.run(clock=MonotonicClock(cfg.loop.spin), drives=drives, controller=Busy(parts.controller(), 0.003))
+        assert drives.state == DriveState.INACTIVE              # never enabled
+    finally:
+        drives.shutdown()
+    # allow_degraded: the run goes on, and its certificate says what the gate found
+    cfg = _cfg("loop.gate_seconds=0.05", "loop.allow_degraded=true", "loop.max_command_age=1.0",
+               "trajectory.t_end=0.05")
+    parts = Assembly(cfg)
+    drives = parts.drives()
+    try:
+        sink = ArraySink(parts.n_cycles)
+        res = parts.run(clock=MonotonicClock(cfg.loop.spin), drives=drives,
+                        controller=Busy(parts.controller(), 0.003), sinks=[sink])
+    finally:
+        drives.shutdown()
+    cert = res.certificate
+    assert res.reason == "completed" and cert is not None and cert["holds"] is False
+    assert cert["work_p50"] > cfg.loop.period and cert["cycles"] >= 1 and "policy" in cert["platform"]
+    assert any(e[1] == "certificate" and e[3]["holds"] is False for e in sink.events)
+    # statistics count from the enable: the gate's cycles are not in them
+    assert res.stats["cycles"] == len(sink.records) == res.cycles
+
+
+def test_no_gate_on_a_simulated_clock():
+    res, _, _ = _run(_cfg())
+    assert res.certificate is None and not any(e[1] == "certificate" for e in res.events)
+
+
+def test_the_mpc_falls_back_to_the_certified_law_when_its_solve_would_miss_the_deadline():
+    """On the simulated clock the solves are made to take 3 periods for a while: once the
+    measured budget no longer fits, the cycles apply the static H_a law u = K_x x + K_r r
+    instead (solver_status FALLBACK) and do not miss; when the solves are fast again the
+    budget decays and the MPC comes back."""
+    from control_fixtures import classical_gains
+    from rtctrl.control.ha_laws import ReferenceLaw
+    from rtctrl.control.torque_limits import saturate
+    from rtctrl.record import SolverStatus
+
+    cfg = _cfg("controller.kind=mpc_ha_reference", "trajectory.t_end=1.0")
+    parts = Assembly(cfg)
+    gains = classical_gains(cfg)
+    ctl = parts.controller(gains=gains)
+    clock = SimulatedClock()
+    solve = ctl.problem.solve
+    slow = (0.2, 0.4)                      # s of simulated time in which a solve takes 3 periods
+
+    def timed_solve(x, R):
+        if slow[0] <= clock.now() < slow[1]:
+            clock.advance(3 * cfg.loop.period)
+        return solve(x, R)
+
+    ctl.problem.solve = timed_solve
+    drives = parts.drives()
+    sink = ArraySink(parts.n_cycles)
+    try:
+        res = parts.run(clock=clock, drives=drives, controller=ctl, sinks=[sink])
+    finally:
+        drives.shutdown()
+    recs = sink.records
+    fell = recs["solver_status"] == SolverStatus.FALLBACK
+    assert res.reason == "completed" and fell.any() and res.stats["fallbacks"] == int(fell.sum())
+    assert recs["missed"].any() and not recs["missed"][fell].any()      # slow solves miss, fallbacks do not
+    in_slow = (recs["t_deadline"] >= slow[0]) & (recs["t_deadline"] < slow[1])
+    assert fell[in_slow].sum() > recs["missed"][in_slow].sum()            # fallbacks replaced misses
+    assert not fell[-1]                                                    # the solve came back
+    law = ReferenceLaw(gains.K_x, gains.K_r)
+    for rec in recs[fell][:20]:
+        u = law(rec["xhat"], rec["r"], np.zeros(4))
+        saturate(u, cfg.robot.u_max)
+        np.testing.assert_allclose(rec["u"], u, rtol=1e-12, atol=1e-15)
+
+
+def test_statistics_past_the_trajectory_stay_right():
+    """With the command plane the loop runs on past the planned cycles: its live statistics
+    (log-spaced histograms past the exact buffer) agree with the exact ones of the records,
+    compute percentiles included (issue: a p99 that equalled the max, compute 'n/a')."""
+    from rtctrl.loop.stats import LOG_RATIO, deadline_stats
+
+    cfg = _cfg()
+    parts = Assembly(cfg)
+    clock = SimulatedClock()
+    rng = np.random.default_rng(3)
+
+    def spend(k, u, rec):                 # each update costs a random 5..80 % of a period
+        clock.advance(rng.uniform(0.05, 0.8) * cfg.loop.period)
+        return u
+
+    box = Mailbox({900: "stop"})
+    drives = parts.drives()
+    sink = ArraySink(1000)
+    try:
+        res = parts.run(clock=clock, drives=drives, controller=Wrapped(parts.controller(), 0, spend),
+                        sinks=[sink], commands=box)
+    finally:
+        drives.shutdown()
+    live, exact = res.stats, deadline_stats(sink.records)
+    assert res.cycles == 900 > parts.n_cycles and live["percentiles"] == "histogram"
+    for name in ("compute", "total"):
+        for key, q in (("p50", 50), ("p99", 99)):
+            higher = float(np.percentile(sink.records["d_" + name], q, method="higher"))
+            assert exact[f"{name}_{key}"] * (1 - 1e-9) <= live[f"{name}_{key}"] <= higher * LOG_RATIO, (name, key)
+        assert live[f"{name}_p99"] < live[f"{name}_max"] == exact[f"{name}_max"]
+    assert live["cycles"] == exact["cycles"] and live["misses"] == exact["misses"]
+
+
+def test_a_lost_sidecar_stops_the_robot_when_the_command_plane_is_on():
+    """With the command plane on, a dead sidecar means no remote stop: after telemetry.sidecar_grace
+    the loop stops the robot itself (safety stop sidecar_lost) and ends the run."""
+    import time
+
+    class Dying(Mailbox):
+        def poll_command(self):
+            if self.polls == 300:
+                self.lost, self.lost_since = True, time.monotonic() - 10.0   # gone long ago
+            return super().poll_command()
+
+    res, sink = _command_run(_cfg(), Dying({}))
+    assert res.reason == "safety" and res.safety == SafetyCode.SIDECAR_LOST and res.safety_cycle == 300
+    assert "command plane (remote stop) is gone" in res.safety_text
+    assert res.final["state"] in ("INACTIVE", "FAULT") and res.final["torque"] == [0.0] * 4

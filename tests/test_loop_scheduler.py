@@ -42,6 +42,9 @@ class SlowController:
     def reset(self, theta0, t0):
         self.calls.clear()
 
+    def elapse(self, periods):
+        """No state to carry."""
+
     def update(self, k, fb, rec):
         self.calls.append(k)
         self.clock.advance(self.cost.get(k, 0.0) * T)
@@ -113,17 +116,25 @@ def test_overrun_policy_counts_match_the_schedule_model(policy):
         assert res.stats["misses"] > 3          # the late cycles that run back to back miss too
 
 
-def test_consecutive_misses_stop_the_robot_in_catch_up_not_in_skip():
-    stall = {20: 10.5}
-    res, recs, _ = _run("catch_up", stall, max_consecutive_misses=5)
-    assert res.reason == "safety" and res.safety == SafetyCode.DEADLINE_MISSES
-    # the stall and the cycles catching up behind it miss; the 5th consecutive one trips
-    assert res.safety_cycle == 24 and recs["cycle"][-1] == 24 and recs["safety"][-1] == SafetyCode.DEADLINE_MISSES
-    assert (recs["safety"][:-1] == 0).all()
+def test_a_stall_shorter_than_the_command_age_limit_is_an_event_a_longer_one_a_stop():
+    # cycle 20 takes 10.5 T = 21 ms: the drives' command is then 11.5 T old at its write (< 50 ms)
+    res, recs, _ = _run("skip", {20: 10.5}, max_command_age=0.05)
+    assert res.reason == "completed" and res.safety == SafetyCode.OK
+    assert res.stats["misses"] == 1 and res.stats["skipped"] == 10
+    assert res.stats["command_age_max"] == pytest.approx(11.5 * T) == recs["command_age"].max()
+    stalls = [e for e in res.events if e[1] == "stall"]
+    assert res.stalls == len(stalls) == 1 and stalls[0][3]["gap_s"] == pytest.approx(11 * T)
+    assert res.stall_max == pytest.approx(11 * T)
+    assert (recs["seq"] == np.arange(len(recs))).all() and recs["cycle"][-1] == 59
+    # catch-up runs the late cycles back to back: many misses, but the drives always had a fresh command
+    res, recs, _ = _run("catch_up", {20: 10.5}, max_command_age=0.05)
+    assert res.reason == "completed" and res.stats["misses"] > 1 and len(recs) == 60
+    # 30.5 T = 61 ms: the command would be 63 ms old at the write (limit 50 ms) -> no write, safety stop
+    res, recs, _ = _run("skip", {20: 30.5}, max_command_age=0.05)
+    assert res.reason == "safety" and res.safety == SafetyCode.COMMAND_AGE and res.safety_cycle == 20
+    assert "command age 63 ms > 50 ms (loop stalled)" in res.safety_text
+    assert recs["cycle"][-1] == 20 and (recs["u"][-1] == 0).all() and recs["safety"][-1] == SafetyCode.COMMAND_AGE
     assert res.final["state"] in ("INACTIVE", "FAULT")
-    assert any(kind == "safety" for _, kind, _, _ in res.events)
-    res, recs, _ = _run("skip", stall, max_consecutive_misses=5)
-    assert res.reason == "completed" and res.stats["misses"] == 1 and res.stats["skipped"] == 10
 
 
 def test_deadlines_are_absolute_and_skip_to_the_first_future_one():
@@ -167,3 +178,17 @@ def test_bring_up_and_final_state_of_a_completed_run():
     res, recs, _ = _run("skip", {}, n=20)
     assert res.final["state"] == DriveState.INACTIVE.name
     assert res.cycles == 20 and (recs["drive_state"] == DriveState.ACTIVE).all()
+
+
+def test_skipped_deadlines_pass_for_the_simulated_plant_too():
+    """Time-true skip: the sim plant is stepped through the skipped periods with the held
+    command, so after a stall plant time = deadline time (= the reference's index)."""
+    cost = {10: 2.5, 30: 3.25}
+    _, recs, _ = _run("skip", cost)
+    res_c, recs_c, _ = _run("catch_up", {})
+    # plant time: the records' deadline index k is the number of periods the plant has run
+    assert recs["skipped"].sum() == 2 + 3
+    k = recs["cycle"]
+    assert (k == np.cumsum(1 + np.r_[0, recs["skipped"][1:]]) - 1).all()
+    # zero torque, the robot at rest: both policies leave it where it was, whatever was skipped
+    np.testing.assert_allclose(recs["theta"][-1], recs_c["theta"][-1], atol=1e-6)

@@ -56,19 +56,29 @@ def test_exact_statistics_match_numpy():
 
 
 def test_bounded_live_stats_give_conservative_histogram_percentiles():
+    """Past its exact buffer (a run longer than planned) the live statistics still give every
+    percentile, from log-spaced histograms: never below the exact value, at most one 1 % bin
+    above the next order statistic (whatever the size: lateness far past loop.hist_max too)."""
+    from rtctrl.loop.stats import LOG_RATIO
+
     recs = _records(seed=5)
+    recs["lateness"][::50] *= 1000.0                      # stalls far beyond the linear histogram
     exact = deadline_stats(recs)
     live = DeadlineStats(keep=100)          # buffer far too small -> histogram percentiles
     for rec in recs:
         live.add_record(rec)
     s = live.summary()
     assert s["percentiles"] == "histogram"
-    for key in ("cycles", "misses", "skipped", "max_consecutive_misses", "lateness_max", "histogram"):
+    for key in ("cycles", "misses", "skipped", "max_consecutive_misses", "lateness_max", "histogram",
+                "compute_max", "total_max", "fallbacks", "command_age_max"):
         assert s[key] == exact[key]
-    for key in ("p50", "p90", "p99"):
-        # upper edge of the quantile's bin: never below the exact value, at most one bin above
-        assert exact[f"lateness_{key}"] <= s[f"lateness_{key}"] <= exact[f"lateness_{key}"] + 10e-6
-    assert s["compute_p99"] is None and s["compute_max"] == exact["compute_max"]
+    for name, field, keys in (("lateness", "lateness", ("p50", "p90", "p99", "p999")),
+                              ("compute", "d_compute", ("p50", "p99")), ("total", "d_total", ("p50", "p99"))):
+        for key in keys:
+            q = {"p50": 50, "p90": 90, "p99": 99, "p999": 99.9}[key]
+            higher = float(np.percentile(recs[field], q, method="higher"))
+            assert exact[f"{name}_{key}"] * (1 - 1e-12) <= s[f"{name}_{key}"] <= higher * LOG_RATIO, (name, key)
+    assert s["lateness_p99"] < s["lateness_max"]          # the stalls do not swamp the percentile
     json.dumps(s)
 
 
@@ -83,6 +93,6 @@ def test_empty_and_dtype():
     s = deadline_stats(new_records(0))
     assert s["cycles"] == 0 and s["lateness_p99"] == 0.0 and s["miss_rate"] == 0.0
     assert CYCLE_DTYPE["y"].shape == (2,) and CYCLE_DTYPE["drive_status"].base == np.uint16
-    assert SOLVER_STATUS[0] == "none" and SAFETY[int(SafetyCode.DEADLINE_MISSES)] == "deadline_misses"
+    assert SOLVER_STATUS[0] == "none" and SAFETY[int(SafetyCode.COMMAND_AGE)] == "command_age"
     with pytest.raises(ValueError):
         DeadlineStats(bin_width=0.0)

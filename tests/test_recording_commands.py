@@ -138,6 +138,57 @@ def test_stats_text_report(recorded, capsys):
     assert int(rows[-1][-1]) == d["histogram"]["overflow"] > 0
 
 
+def test_stats_percentiles_equal_numpy_with_skips_and_a_tail_past_the_histogram(tmp_path, capsys):
+    """Issue 11 Why 8: `rtctrl stats` percentiles are numpy's percentiles of exactly the recorded cycles,
+    also with many skipped deadlines and a lateness tail beyond the histogram (where a histogram
+    percentile can only say "the max"), and on a recovered (truncated) recording."""
+    n, period = 6000, CONFIG["loop"]["period"]
+    recs = synthetic_records(n, seed=8, skip_rate=0.05)
+    rng = np.random.default_rng(12)
+    late = rng.exponential(40e-6, n)
+    tail = rng.random(n) < 0.02                          # 2 %: 6 .. 200 ms, past hist_max = 5 ms
+    late[tail] = rng.uniform(6e-3, 0.2, int(tail.sum()))
+    recs["lateness"] = late
+    recs["t_wake"] = recs["t_deadline"] + late
+    recs["missed"] = late + recs["d_total"] > period
+    assert recs["skipped"].sum() > 400 and np.diff(recs["cycle"]).max() > 1
+    path = tmp_path / "skips.mcap"
+    record_file(path, recs)
+
+    def check(d: dict, r: np.ndarray) -> None:
+        lat, comp, tot = r["lateness"], r["d_compute"], r["d_total"]
+        assert d["cycles"] == len(r) and d["percentiles"] == "exact"
+        for key, q in (("p50", 50), ("p90", 90), ("p99", 99), ("p999", 99.9)):
+            assert d[f"lateness_{key}"] == float(np.percentile(lat, q)), key
+        for name, v in (("compute", comp), ("total", tot)):
+            assert (d[f"{name}_p50"], d[f"{name}_p99"], d[f"{name}_max"]) == \
+                (float(np.percentile(v, 50)), float(np.percentile(v, 99)), float(v.max())), name
+        assert d["lateness_max"] == float(lat.max()) and d["lateness_mean"] == pytest.approx(lat.mean(), rel=1e-12)
+        assert d["lateness_p99"] < 0.8 * d["lateness_max"]       # the tail is 2 %: p99 inside it, not its max
+        assert d["skipped"] == int(r["skipped"].sum()) and d["misses"] == int(r["missed"].sum())
+        bins = int(round(CONFIG["loop"]["hist_max"] / CONFIG["loop"]["hist_bin"]))
+        assert d["histogram"]["overflow"] == int(sum(int(v / CONFIG["loop"]["hist_bin"]) >= bins for v in lat))
+
+    out = _stats_json(path, capsys)
+    check(out["deadline"], recs)
+    assert (out["first_cycle"], out["last_cycle"]) == (0, int(recs["cycle"][-1]))
+    assert out["duration"] == pytest.approx(recs["cycle"][-1] * period, rel=1e-9)
+    assert main(["stats", str(path)]) == 0
+    text = capsys.readouterr().out
+    lateness = next(line for line in text.splitlines() if line.startswith("lateness "))
+    assert [float(v) for v in lateness.split()[1:4]] == [round(float(np.percentile(late, q)) * 1e6, 1)
+                                                          for q in (50, 90, 99)]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    assert main(["recover", str(cut)]) == 0
+    capsys.readouterr()
+    kept = _stats_json(tmp_path / "cut.recovered.mcap", capsys)
+    k = kept["deadline"]["cycles"]
+    assert 0 < k < n and kept["last_cycle"] == int(recs["cycle"][k - 1])
+    check(kept["deadline"], recs[:k])
+    assert kept["stored"] == kept["deadline"]               # recomputed by recover from the same records
+
+
 def test_plot_writes_png(recorded, tmp_path, capsys):
     path, _ = recorded
     png = tmp_path / "run.png"

@@ -232,3 +232,18 @@ def test_bad_files_give_one_line_errors(tmp_path, intact):
         recover(magic_only, tmp_path / "m.out.mcap")
     with pytest.raises(RecordingError, match="must differ"):
         recover(intact[0], intact[0])
+
+
+def test_a_recording_made_before_the_timing_fields_still_reads():
+    """Cycle messages without ``seq`` / ``command_age`` (recorded before those fields existed)."""
+    from rtctrl.record import new_records
+    from rtctrl.recording.codec import ADDED_FIELDS, cycle_to_json
+
+    recs = new_records(5)
+    recs["cycle"] = [0, 1, 3, 4, 5]
+    old = [{k: v for k, v in cycle_to_json(r).items() if k not in ADDED_FIELDS} for r in recs]
+    back = records_from_json(old)
+    assert back["seq"].tolist() == [0, 1, 2, 3, 4] and (back["command_age"] == 0).all()
+    assert back["cycle"].tolist() == [0, 1, 3, 4, 5]
+    with pytest.raises(RecordingError, match="has no field 'seq'"):    # a mixed file is damage, not age
+        records_from_json([cycle_to_json(recs[0]), old[1]])

@@ -2,8 +2,12 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import subprocess
+import sys
 import time
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +21,7 @@ from rtctrl.telemetry.sidecar import RingSink
 
 @pytest.fixture
 def channel():
-    ch = Channel.create(records=8, events=4, commands=4, replies=4)
+    ch = Channel.create(records=8, events=4, commands=4, stops=2)
     yield ch
     ch.close()
 
@@ -68,8 +72,10 @@ def test_full_ring_drops_with_exact_count(channel):
 def test_capacity_and_attach_errors():
     with pytest.raises(RingError, match="capacity"):
         Channel.create(records=1)
+    with pytest.raises(RingError, match="a reply could find no slot"):
+        Channel.create(records=8, commands=4, stops=2, replies=5)
     with pytest.raises(RingError, match="does not exist"):
-        Channel.attach("rtctrl-no-such-segment", (8, 4, 4, 4))
+        Channel.attach("rtctrl-no-such-segment", (8, 4, 4, 2, 6))
     assert issubclass(RingError, TelemetryError)
 
 
@@ -88,7 +94,8 @@ def test_events_are_truncated_and_flagged(channel):
 
 
 def test_mailbox_round_trip(channel):
-    """Commands the sidecar side pushes come out of Sidecar.poll_command's decoding; replies go back."""
+    """Commands the sidecar side pushes come out of Sidecar.poll_command's decoding, stop first; every
+    command taken out of the mailbox is answered exactly once (expired and stale ones by poll_command)."""
     from rtctrl.command_rules import VERBS
     from rtctrl.telemetry.sidecar import Sidecar
 
@@ -99,15 +106,61 @@ def test_mailbox_round_trip(channel):
     channel.commands.push((41, VERBS.index("fault_reset"), later))
     cmd = side.poll_command()
     assert cmd == Command(41, "fault_reset") and side.poll_command() is None
-    # expired commands (the plane answered "timeout") are dropped, never handed to the loop
-    channel.commands.push((42, VERBS.index("enable"), time.monotonic() - 1.0))
-    channel.commands.push((43, VERBS.index("disable"), time.monotonic() - 1e-6))
-    channel.commands.push((44, VERBS.index("stop"), later))
-    assert side.poll_command() == Command(44, "stop") and side.poll_command() is None
-    assert len(channel.commands) == 0
+    assert channel.get("taken") == 41
     side.reply(cmd, False, "fault_reset not allowed " + "z" * 300)
     rep = channel.replies.pop()
     assert rep["id"] == 41 and not rep["ok"] and len(rep["text"]) == 200
+    # expired commands (the plane answers "timeout") are answered "expired", never handed to the loop
+    channel.commands.push((42, VERBS.index("enable"), time.monotonic() - 1.0))
+    channel.commands.push((43, VERBS.index("disable"), time.monotonic() - 1e-6))
+    channel.commands.push((44, VERBS.index("enable"), later))
+    channel.stops.push((45, VERBS.index("stop"), later))
+    assert side.poll_command() == Command(45, "stop")          # stop first, though pushed last
+    side.reply(Command(45, "stop"), True, "stopping")
+    assert side.poll_command() == Command(44, "enable") and side.poll_command() is None
+    assert len(channel.commands) == 0
+    replies = [channel.replies.pop() for _ in range(3)]
+    assert [(int(r["id"]), bool(r["ok"])) for r in replies] == [(45, True), (42, False), (43, False)]
+    assert all(r["text"].startswith(b"expired") for r in replies[1:])
+    # a dead sidecar's commands (id below valid_from) are refused as stale, except stop
+    channel.set("valid_from", 100)
+    channel.commands.push((46, VERBS.index("disable"), later))
+    channel.stops.push((47, VERBS.index("stop"), later))
+    assert side.poll_command() == Command(47, "stop") and side.poll_command() is None
+    rep = channel.replies.pop()
+    assert int(rep["id"]) == 46 and rep["text"].startswith(b"stale")
+
+
+def test_segments_are_named_by_owner_and_unlinked_on_close(tmp_path):
+    from rtctrl.telemetry.ring import SHM_PREFIX, reclaim_stale, segment_name
+
+    ch = Channel.create(records=8)
+    path = Path("/dev/shm") / ch.name
+    assert ch.name.startswith(f"{SHM_PREFIX}{os.getpid()}-") and path.exists()
+    assert ch.name not in reclaim_stale()                     # a live owner's segment is never touched
+    ch.close()
+    assert not path.exists()
+    ch.close()                                                # idempotent
+    # names of a dead owner, of a reused pid (other start time) and foreign names, in a scratch folder
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)
+    names = [f"{SHM_PREFIX}{pid}-123-abcd", f"{SHM_PREFIX}{os.getpid()}-1-abcd", segment_name(), "other-1-2-ab",
+             f"{SHM_PREFIX}{os.getpid()}-x-ab"]
+    for n in names:
+        (tmp_path / n).write_bytes(b"")
+    removed = reclaim_stale(tmp_path)
+    assert sorted(removed) == sorted(names[:2])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names[2:])
+
+
+def test_a_channel_never_closed_is_unlinked_when_collected():
+    ch = Channel.create(records=8)
+    path = Path("/dev/shm") / ch.name
+    del ch
+    import gc
+
+    gc.collect()
+    assert not path.exists()
 
 
 def _consumer(name: str, caps: tuple, go, conn) -> None:
@@ -155,4 +208,4 @@ def test_cross_process_stalled_consumer_exact_drops():
 
 def test_nbytes_alignment():
     assert SpscRing.nbytes(CYCLE_DTYPE, 3) % 64 == 0
-    assert Channel.size((8, 4, 4, 4)) >= 8 * CYCLE_DTYPE.itemsize
+    assert Channel.size((8, 4, 4, 2, 6)) >= 8 * CYCLE_DTYPE.itemsize

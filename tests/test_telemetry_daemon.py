@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +63,8 @@ def test_daemon_streams_answers_and_obeys_stop(tmp_path):
     record = tmp_path / "run.mcap"
     # the motion starts late: the robot rests at the trajectory's start while the commands run
     sets = ["trajectory.t_start=10", "trajectory.duration=10", "trajectory.t_end=25",
-            "controller.kind=computed_torque", "loop.max_consecutive_misses=1000000",
+            "controller.kind=computed_torque", "loop.max_command_age=1.0", "loop.gate_seconds=0.2",
+            "loop.allow_degraded=true",
             "telemetry.name=robo1", f"telemetry.listen=[tcp/127.0.0.1:{daemon_port}]",
             f"telemetry.connect=[tcp/127.0.0.1:{sub_port}]", "telemetry.commands=true",
             "telemetry.status_period=0.2",
@@ -78,9 +80,12 @@ def test_daemon_streams_answers_and_obeys_stop(tmp_path):
         stats = [json.loads(r.ok.payload.to_bytes()) for r in z.get("rtctrl/robo1/stats", timeout=5.0)]
         assert len(stats) == 1 and stats[0]["deadline"]["cycles"] >= 300
         replies = []
-        for verb, payload in (("enable", b""), ("stop", b"{oops"), ("launch", b""), ("disable", b""),
-                              ("enable", b""), ("start_trajectory", b""), ("fault_reset", b""),
-                              ("stop", b'{"client": "t"}')):
+        def nonce() -> bytes:
+            return json.dumps({"nonce": str(uuid.uuid4())}).encode()
+
+        for verb, payload in (("enable", nonce()), ("stop", b"{oops"), ("launch", nonce()), ("disable", nonce()),
+                              ("enable", nonce()), ("start_trajectory", nonce()), ("fault_reset", nonce()),
+                              ("stop", b'{"client": "t", "seq": 1}')):
             (r,) = list(z.get(f"rtctrl/robo1/cmd/{verb}", payload=payload, timeout=40.0))
             body = (r.ok if r.ok is not None else r.err).payload.to_bytes()
             replies.append((r.ok is not None, json.loads(body)["text"]))

@@ -8,7 +8,8 @@ import pytest
 from rtctrl import config
 from rtctrl.command_rules import VERBS, refusal
 from rtctrl.errors import CommandError, ConfigError, RtctrlError, TelemetryError
-from rtctrl.telemetry.commands import MAX_PAYLOAD, validate
+from rtctrl.telemetry.commands import (MAX_DEPTH, MAX_PAYLOAD, NONCE_MAX, NONCE_WINDOW, ReplayGuard, nesting_depth,
+                                       validate)
 from rtctrl.telemetry.session import Keys, client_config, daemon_config, robot_name
 
 
@@ -79,12 +80,63 @@ def test_keys_and_names():
 
 
 def test_validate_accepts_and_rejects():
-    assert validate("rtctrl/pkm/cmd/stop", b"", "pkm", VERBS) == "stop"
-    assert validate("rtctrl/pkm/cmd/stop", b' {"client": "ui", "reason": "done"} ', "pkm", VERBS) == "stop"
-    for key, payload in [("rtctrl/other/cmd/stop", b""), ("rtctrl/pkm/cmd/stop", b"x" * (MAX_PAYLOAD + 1))]:
-        with pytest.raises(CommandError) as err:
+    assert validate("rtctrl/pkm/cmd/stop", b'{"nonce": "0123456789abcdef"}', "pkm", VERBS).verb == "stop"
+    req = validate("rtctrl/pkm/cmd/stop", b' {"client": "ui", "seq": 7, "reason": "done"} ', "pkm", VERBS)
+    assert req == ("stop", {"client": "ui", "seq": 7, "reason": "done"})
+    for key, payload, words in [
+        ("rtctrl/other/cmd/stop", b'{"nonce": "0123456789abcdef"}', "not under"),
+        ("rtctrl/pkm/cmd/stop", b"x" * (MAX_PAYLOAD + 1), "too large"),
+        ("rtctrl/pkm/cmd/stop", b"", "replay protection"),                  # no nonce, no seq
+        ("rtctrl/pkm/cmd/stop", b'{"client": "ui"}', "replay protection"),
+        ("rtctrl/pkm/cmd/stop", b'{"seq": 3}', "needs a \"client\""),
+        ("rtctrl/pkm/cmd/stop", b'{"client": "ui", "seq": 3.0}', "integer"),
+        ("rtctrl/pkm/cmd/stop", b'{"client": "ui", "seq": -1}', "seq"),
+        ("rtctrl/pkm/cmd/stop", b'{"nonce": "short"}', "nonce"),
+        ("rtctrl/pkm/cmd/stop", b'{"nonce": "0123456789abcdef", "nonce": "0123456789abcdeg"}', "twice"),
+        ("rtctrl/pkm/cmd/stop", b'{"client": "ui", "seq": NaN}', "not JSON"),
+        ("rtctrl/pkm/cmd/stop", b"[" * 1024, "nested too deeply"),
+        ("rtctrl/pkm/cmd/stop", b'{"reason": "[[[[[[[[[[", "nonce": "0123456789abcdef"', "not JSON"),
+        ("rtctrl/pkm/cmd/stop", b'{"nonce": "\xff\xfe0123456789"}', "not UTF-8"),
+    ]:
+        with pytest.raises(CommandError, match=None) as err:
             validate(key, payload, "pkm", VERBS)
         assert isinstance(err.value, RtctrlError) and isinstance(err.value, ValueError)
+        assert words in str(err.value), (payload, str(err.value))
+
+
+def test_nesting_depth_counts_brackets_outside_strings_only():
+    assert nesting_depth(b'{"a": [1, {"b": 2}]}') == 3
+    assert nesting_depth(b'{"a": "[[[[[[[[\\"]]]]"}') == 1          # inside a string (with an escaped quote)
+    assert nesting_depth(b"[" * 100000) == MAX_DEPTH + 1               # stops counting past the limit
+
+
+def test_replay_guard_refuses_replays_and_stale_sequence_numbers():
+    guard = ReplayGuard()
+    assert guard.admit({"nonce": "n-000001"}, now=0.0) == [("nonce", "n-000001", 0.0)]
+    with pytest.raises(CommandError, match="replayed"):
+        guard.admit({"nonce": "n-000001"}, now=1.0)
+    guard.admit({"client": "a", "seq": 5}, now=1.0)
+    for seq in (5, 4):
+        with pytest.raises(CommandError, match="stale: seq"):
+            guard.admit({"client": "a", "seq": seq}, now=2.0)
+    guard.admit({"client": "b", "seq": 1}, now=2.0)                  # per client
+    guard.admit({"client": "a", "seq": 6}, now=2.0)
+    # a refused command is not remembered; the state carries over to a restarted sidecar
+    with pytest.raises(CommandError):
+        guard.admit({"client": "a", "seq": 9, "nonce": "n-000001"}, now=3.0)
+    heir = ReplayGuard(guard.entries(now=3.0))
+    guard.admit({"client": "a", "seq": 9}, now=3.0)
+    with pytest.raises(CommandError, match="replayed"):
+        heir.admit({"nonce": "n-000001"}, now=3.0)
+    with pytest.raises(CommandError, match="stale"):
+        heir.admit({"client": "a", "seq": 6}, now=3.0)
+    # bounded memory: nonces expire after the window, at most NONCE_MAX are kept
+    g = ReplayGuard()
+    g.admit({"nonce": "old-nonce"}, now=0.0)
+    g.admit({"nonce": "old-nonce"}, now=NONCE_WINDOW + 1.0)          # forgotten after the window
+    for i in range(NONCE_MAX + 10):
+        g.admit({"nonce": f"nonce-{i:06d}"}, now=NONCE_WINDOW + 2.0)
+    assert len(g.entries(now=NONCE_WINDOW + 2.0)) <= NONCE_MAX
 
 
 def test_state_rules():

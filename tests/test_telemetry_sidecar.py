@@ -10,10 +10,8 @@ Every wait below is bounded but nothing asserts on time.
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -27,192 +25,7 @@ import zenoh
 from rtctrl.loop.stats import deadline_stats
 from rtctrl.recording.codec import records_from_json
 
-ROOT = Path(__file__).resolve().parents[1]
-PERIOD = 0.002
-STATE = {"INACTIVE": 1, "ACTIVE": 2, "FAULT": 3}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def sidecar_of(cfg, record_path: Path | None, run_info: dict):
-    """The Sidecar the daemon builds from a whole config: its two sections plus the explicit values."""
-    from rtctrl.telemetry.sidecar import Sidecar
-
-    return Sidecar(cfg.telemetry, cfg.recording, record_path=record_path, config_doc=cfg.to_dict(),
-                   run_info=run_info, hist_bin=cfg.loop.hist_bin, hist_max=cfg.loop.hist_max,
-                   loop_cpu=cfg.loop.realtime.cpu)
-
-
-# ---------------------------------------------------------------------------- the test producer ("loop")
-def fake_loop(overrides: list[str], record: str | None, go, halt, out, pushed) -> None:
-    """A 500 Hz synthetic loop feeding a real Sidecar (runs in its own spawned process)."""
-    from rtctrl import config
-    from rtctrl.command_rules import refusal
-    from rtctrl.record import new_records
-
-    cfg = config.load(None, overrides)
-    side = sidecar_of(cfg, Path(record) if record else None, {"test": "fake_loop"})
-    side.start()
-    out.put(("ready", side.pid))
-    go.wait(60)
-    rec = new_records(1)[0]
-    state, running, handled = "INACTIVE", False, []
-    t0 = time.monotonic()
-    k = 0
-    while not halt.is_set():
-        deadline = t0 + k * PERIOD
-        time.sleep(max(0.0, deadline - time.monotonic()))
-        wake = time.monotonic()
-        rec["cycle"], rec["t_deadline"], rec["t_wake"], rec["lateness"] = k, deadline, wake, wake - deadline
-        rec["r"] = (0.1 * np.sin(k * PERIOD), 0.0)
-        rec["y"] = rec["r"] + (1e-4 * np.cos(k), 0.0)
-        rec["u"] = np.arange(4.0) * 0.01 * k
-        rec["drive_state"] = STATE[state]
-        side.sink.push(rec)
-        k += 1
-        pushed.value = k
-        cmd = side.poll_command()
-        if cmd is not None:
-            why = refusal(cmd.verb, state, running)
-            handled.append((cmd.verb, why is None))
-            if why is not None:
-                side.reply(cmd, False, why)
-                continue
-            if cmd.verb == "enable":
-                state = "ACTIVE"
-            elif cmd.verb == "disable":
-                state, running = "INACTIVE", False
-            elif cmd.verb == "start_trajectory":
-                running = True
-            elif cmd.verb == "fault_reset":
-                state = "INACTIVE"
-            side.reply(cmd, True, f"{cmd.verb} done")
-            if cmd.verb == "stop":
-                break
-    out.put(("done", {"cycles": k, "handled": handled, "sidecar": side.stop()}))
-
-
-class FakeDaemon:
-    def __init__(self, port: int, *settings: str, record: Path | None = None) -> None:
-        ctx = mp.get_context("spawn")
-        self.port = port
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.go, self.halt, self.out = ctx.Event(), ctx.Event(), ctx.Queue()
-        self.pushed = ctx.RawValue("q", 0)
-        # command_timeout: a stalled VM must not turn the loop's answer into a timeout reply
-        overrides = [f"telemetry.listen=[{self.endpoint}]", "telemetry.status_period=0.2",
-                     "telemetry.command_timeout=30", *settings]
-        self.proc = ctx.Process(target=fake_loop, args=(overrides, str(record) if record else None,
-                                                        self.go, self.halt, self.out, self.pushed))
-        self.result: dict | None = None
-
-    def launch(self) -> "FakeDaemon":
-        self.proc.start()
-        return self
-
-    def ready(self) -> "FakeDaemon":
-        kind, self.sidecar_pid = self.out.get(timeout=60)
-        assert kind == "ready"
-        return self
-
-    def start(self) -> "FakeDaemon":
-        return self.launch().ready()
-
-    def finish(self) -> dict:
-        self.halt.set()
-        self.go.set()
-        kind, self.result = self.out.get(timeout=60)
-        self.proc.join(30)
-        return self.result
-
-    def kill(self) -> None:
-        if self.proc.is_alive():
-            self.proc.kill()
-            self.proc.join(10)
-
-
-def session(*endpoints: str, user: str | None = None, password: str | None = None) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("connect/endpoints", json.dumps(list(endpoints)))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    if user is not None:
-        conf.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
-    return zenoh.open(conf)
-
-
-class Collector:
-    """Everything a subscriber sees under rtctrl/*/..., per robot name."""
-
-    def __init__(self, z: zenoh.Session) -> None:
-        self.lock = threading.Lock()
-        self.telemetry: dict[str, list[dict]] = {}
-        self.status: dict[str, list[dict]] = {}
-        self.events: dict[str, list[dict]] = {}
-        self.alive: list[tuple[str, str]] = []
-        self.subs = [
-            z.declare_subscriber("rtctrl/*/telemetry", lambda s: self._add(self.telemetry, s)),
-            z.declare_subscriber("rtctrl/*/status", lambda s: self._add(self.status, s)),
-            z.declare_subscriber("rtctrl/*/events", lambda s: self._add(self.events, s)),
-            z.liveliness().declare_subscriber("rtctrl/*/alive", self._alive, history=True),
-        ]
-
-    def _add(self, into: dict, sample: zenoh.Sample) -> None:
-        msg = json.loads(sample.payload.to_bytes())
-        with self.lock:
-            into.setdefault(str(sample.key_expr).split("/")[1], []).append(msg)
-
-    def _alive(self, sample: zenoh.Sample) -> None:
-        with self.lock:
-            kind = "PUT" if sample.kind == zenoh.SampleKind.PUT else "DELETE"
-            self.alive.append((str(sample.key_expr).split("/")[1], kind))
-
-    def cycles(self, name: str) -> list[int]:
-        with self.lock:
-            return [m["cycle"] for m in self.telemetry.get(name, [])]
-
-
-def wait_for(cond, timeout: float = 30.0, what: str = "") -> None:
-    end = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError(f"gave up waiting for {what}")
-        time.sleep(0.02)
-
-
-def connected(z: zenoh.Session, col: Collector, name: str) -> None:
-    """Wait until the daemon's token is seen and a stats query round-trips (declarations exchanged)."""
-    wait_for(lambda: (name, "PUT") in col.alive, what=f"{name}'s liveliness token")
-    wait_for(lambda: any(r.ok for r in z.get(f"rtctrl/{name}/stats", timeout=2.0)), what=f"{name} stats")
-
-
-@pytest.fixture
-def zopen():
-    """Open zenoh sessions that are closed at teardown even when the test fails (an open session's
-    callback threads would keep the interpreter from exiting)."""
-    opened: list[zenoh.Session] = []
-
-    def factory(*endpoints: str, **auth: str) -> zenoh.Session:
-        opened.append(session(*endpoints, **auth))
-        return opened[-1]
-
-    yield factory
-    for z in opened:
-        z.close()
-
-
-@pytest.fixture
-def daemons():
-    started: list[FakeDaemon] = []
-    yield started
-    for d in started:
-        d.kill()
+from telemetry_fixtures import (ROOT, STATE, Collector, FakeDaemon, connected, free_port, nonce, sidecar_of, wait_for)
 
 
 # ---------------------------------------------------------------------------- tests
@@ -319,7 +132,6 @@ def _shipped(tmp_path: Path, name: str, endpoint: str) -> Path:
     return path
 
 
-
 MALFORMED = [  # (key suffix, payload, expected text in the error reply)
     ("cmd/bogus", b"", "unknown verb"),
     ("cmd/ENABLE", b"", "unknown verb"),
@@ -327,7 +139,7 @@ MALFORMED = [  # (key suffix, payload, expected text in the error reply)
     ("cmd/fault_reset", b"", "not allowed by telemetry.command_verbs"),
     ("cmd/enable", b"not json", "not JSON"),
     ("cmd/enable", b"{", "not JSON"),
-    ("cmd/enable", b"\xff\xfe", "not JSON"),
+    ("cmd/enable", b"\xff\xfe", "not UTF-8"),
     ("cmd/enable", b"[]", "is not of type 'object'"),
     ("cmd/enable", b"1", "is not of type 'object'"),
     ("cmd/enable", b'"enable"', "is not of type 'object'"),
@@ -360,7 +172,8 @@ def test_commands_validated_authorised_and_answered(tmp_path, daemons, zopen):
     connected(op, col, "pkm")
     d.go.set()
 
-    def send(z: zenoh.Session, suffix: str, payload: bytes = b"", timeout: float = 40.0) -> list[dict]:
+    def send(z: zenoh.Session, suffix: str, payload: bytes | None = None, timeout: float = 40.0) -> list[dict]:
+        payload = nonce() if payload is None else payload
         out = []
         for r in z.get(f"rtctrl/pkm/{suffix}", payload=payload, timeout=timeout):
             body = json.loads((r.ok if r.ok is not None else r.err).payload.to_bytes())
@@ -373,14 +186,14 @@ def test_commands_validated_authorised_and_answered(tmp_path, daemons, zopen):
             return bool(msgs) and msgs[-1]["drive_state"] == [value] * 4
 
     wait_for(lambda: state_seen(STATE["INACTIVE"]), what="telemetry")
-    (r,) = send(op, "cmd/enable", b'{"client": "test"}')
+    (r,) = send(op, "cmd/enable", b'{"client": "test", "seq": 1}')
     assert r["_ok"] and r["ok"] and r["verb"] == "enable" and r["text"] == "enable done"
     wait_for(lambda: state_seen(STATE["ACTIVE"]), what="drives ACTIVE in telemetry")
     (r,) = send(op, "cmd/enable")
     assert not r["_ok"] and "not allowed in drive state ACTIVE" in r["text"]
     (r,) = send(op, "cmd/start_trajectory")
     assert r["_ok"]
-    (r,) = send(op, "cmd/start_trajectory", b"{}")
+    (r,) = send(op, "cmd/start_trajectory", b'{"client": "test", "seq": 2}')
     assert not r["_ok"] and "already running" in r["text"]
     for suffix, payload, expected in MALFORMED:
         replies = send(op, suffix, payload)
@@ -389,7 +202,7 @@ def test_commands_validated_authorised_and_answered(tmp_path, daemons, zopen):
     for verb in ("enable", "disable", "stop", "start_trajectory", "disable"):
         assert send(viewer, f"cmd/{verb}", timeout=5.0) == []         # denied by the ACL: no reply at all
     assert any(r["_ok"] for r in send(viewer, "stats"))               # ... while viewing is allowed
-    (r,) = send(op, "cmd/disable", b'{"reason": "end of test"}')
+    (r,) = send(op, "cmd/disable", b'{"reason": "end of test", "client": "test", "seq": 3}')
     assert r["_ok"]
     wait_for(lambda: state_seen(STATE["INACTIVE"]), what="drives INACTIVE in telemetry")
     (r,) = send(op, "cmd/stop")
@@ -397,8 +210,8 @@ def test_commands_validated_authorised_and_answered(tmp_path, daemons, zopen):
     kind, res = d.out.get(timeout=60)          # the stop command ended the loop
     d.proc.join(30)
     # the loop saw exactly the valid commands (the malformed and unauthorised never reached it)
-    assert res["handled"] == [("enable", True), ("enable", False), ("start_trajectory", True),
-                              ("start_trajectory", False), ("disable", True), ("stop", True)]
+    assert [h[:2] for h in res["handled"]] == [("enable", True), ("enable", False), ("start_trajectory", True),
+                                               ("start_trajectory", False), ("disable", True), ("stop", True)]
     side = res["sidecar"]
     assert side["commands_accepted"] == 4 and side["commands_rejected"] == 2 + len(MALFORMED)
     assert side["ring_dropped"] == 0 and side["records_lost"] == 0 and side["records"] == res["cycles"]
@@ -423,7 +236,7 @@ def test_commands_off_by_default(daemons, zopen):
 def test_sidecar_death_is_counted_and_the_loop_goes_on(daemons, zopen):
     """SIGKILL the sidecar mid-run: the loop keeps its cycles, the ring fills and drops with an exact
     count, the liveliness token vanishes and stop() reports the loss."""
-    d = FakeDaemon(free_port(), "telemetry.ring_capacity=64").start()
+    d = FakeDaemon(free_port(), "telemetry.ring_capacity=64", "telemetry.sidecar_restarts=0").start()
     daemons.append(d)
     z = zopen(d.endpoint)
     col = Collector(z)
@@ -433,11 +246,11 @@ def test_sidecar_death_is_counted_and_the_loop_goes_on(daemons, zopen):
     os.kill(d.sidecar_pid, signal.SIGKILL)
     wait_for(lambda: ("pkm", "DELETE") in col.alive, what="the token to vanish")
     seen_at_kill = len(col.cycles("pkm"))
-    pushed_at_kill = d.pushed.value
-    wait_for(lambda: d.pushed.value >= pushed_at_kill + 200, what="200 more cycles")
+    pushed_at_kill = d.pushed
+    wait_for(lambda: d.pushed >= pushed_at_kill + 200, what="200 more cycles")
     res = d.finish()
     side = res["sidecar"]
-    assert side["sidecar"] == "died"
+    assert side["sidecar"] == "died" and side["restarts"] == 0 and not side["ok"] and side["data_lost"]
     assert side["records_offered"] == res["cycles"] > side["records_consumed"] + 64
     assert side["ring_dropped"] == side["records_offered"] - side["records_consumed"] - 64   # exact
     assert side["records_lost"] == side["records_offered"] - side["records_consumed"]
@@ -453,7 +266,7 @@ def test_port_in_use_is_a_clear_error(daemons):
     daemons.append(d)
     cfg = config.load(None, [f"telemetry.listen=[{d.endpoint}]"])
     side = sidecar_of(cfg, None, {})
-    with pytest.raises(TelemetryError, match="the sidecar failed to start: .*cannot open the zenoh session"):
+    with pytest.raises(TelemetryError, match=r"^telemetry.listen: tcp/127.0.0.1:\d+ is already in use"):
         side.start()
     assert not side.alive and side.stop()["sidecar"] == "failed"
 
@@ -487,13 +300,13 @@ def test_router_deployment_with_acl(tmp_path, daemons):
             d.go.set()
             wait_for(lambda: len(col.cycles("cell7")) >= 200, what="telemetry through the router")
             assert list(viewer.get("rtctrl/cell7/cmd/stop", timeout=2.0)) == []     # a viewer may not command
-            (r,) = list(op.get("rtctrl/cell7/cmd/enable", timeout=40.0))
+            (r,) = list(op.get("rtctrl/cell7/cmd/enable", payload=nonce(), timeout=40.0))
             assert r.ok is not None and json.loads(r.ok.payload.to_bytes())["text"] == "enable done"
-            (r,) = list(op.get("rtctrl/cell7/cmd/stop", timeout=40.0))
+            (r,) = list(op.get("rtctrl/cell7/cmd/stop", payload=nonce(), timeout=40.0))
             assert r.ok is not None
             kind, res = d.out.get(timeout=60)
             d.proc.join(30)
-            assert res["handled"] == [("enable", True), ("stop", True)]
+            assert [h[:2] for h in res["handled"]] == [("enable", True), ("stop", True)]
             wait_for(lambda: ("cell7", "DELETE") in col.alive, what="the token to vanish through the router")
             wait_for(lambda: len(col.cycles("cell7")) >= res["cycles"], timeout=10, what="the last telemetry")
             assert col.cycles("cell7") == list(range(res["cycles"]))
@@ -546,9 +359,9 @@ def test_sigterm_to_the_sidecar_waits_for_the_loop_to_close_the_ring(tmp_path):
 def test_untaken_commands_expire_unexecuted_and_a_full_mailbox_is_busy(zopen):
     """A stalled loop takes nothing from the mailbox: one command beyond MAILBOX is refused "busy", the
     others expire with a "timeout" reply, and the loop, when it polls again, gets none of them (a command
-    the client was told failed is never carried out behind its back)."""
+    the client was told failed is never carried out behind its back): it answers each "expired"."""
     from rtctrl import config
-    from rtctrl.telemetry.commands import MAILBOX, CommandPlane
+    from rtctrl.telemetry.commands import MAILBOX, STOP_SLOTS, CommandPlane
     from rtctrl.telemetry.ring import Channel
     from rtctrl.telemetry.session import daemon_config, open_session
     from rtctrl.telemetry.sidecar import Sidecar
@@ -557,7 +370,7 @@ def test_untaken_commands_expire_unexecuted_and_a_full_mailbox_is_busy(zopen):
     cfg = config.load(None, [f"telemetry.listen=[tcp/127.0.0.1:{port}]", "telemetry.commands=true",
                              "telemetry.command_timeout=0.3"])
     server = open_session(daemon_config(cfg.telemetry))
-    chan = Channel.create(records=16, commands=MAILBOX, replies=MAILBOX)
+    chan = Channel.create(records=16, commands=MAILBOX, stops=STOP_SLOTS)
     plane = CommandPlane(server, cfg.telemetry, chan, lambda *event: None)
     halt = threading.Event()
 
@@ -572,7 +385,7 @@ def test_untaken_commands_expire_unexecuted_and_a_full_mailbox_is_busy(zopen):
         client = zopen(f"tcp/127.0.0.1:{port}")
         wait_for(lambda: any(r.err is not None for r in client.get("rtctrl/pkm/cmd/bogus", timeout=2.0)),
                  what="the command queryable")
-        pending = [client.get("rtctrl/pkm/cmd/disable", timeout=60.0) for _ in range(MAILBOX + 1)]
+        pending = [client.get("rtctrl/pkm/cmd/disable", payload=nonce(), timeout=60.0) for _ in range(MAILBOX + 1)]
         texts = []
         for handler in pending:
             for r in handler:
@@ -591,5 +404,6 @@ def test_untaken_commands_expire_unexecuted_and_a_full_mailbox_is_busy(zopen):
         loop._chan = chan
         assert len(chan.commands) == MAILBOX             # still in the ring, but expired:
         assert loop.poll_command() is None and len(chan.commands) == 0
+        assert len(chan.replies) == MAILBOX and chan.replies.dropped == 0   # each answered "expired"
     finally:
         chan.close()

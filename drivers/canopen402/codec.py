@@ -42,10 +42,14 @@ def nmt_frame(command: int, node: int = pr.NMT_ALL_NODES) -> can.Message:
 
 
 class CommandFrames:
-    """The master's cyclic output: RPDO1 (controlword, target torque) of every drive and the SYNC frame.
+    """The master's cyclic output: RPDO1 (controlword, target torque, master cycle counter) of every drive
+    and the SYNC frame.
 
     ``controlword`` and ``torque`` (raw: 1/1000 of the rated torque) are the
-    per-drive values the next :meth:`pack` puts into the RPDOs.
+    per-drive values the next :meth:`pack` puts into the RPDOs. ``counter`` is the
+    master cycle counter (object 0x2000, u8) of the frames packed last: every
+    :meth:`pack` increments it (mod 256), so the drives see it change with every
+    cycle the master really runs (liveness; ``drives.liveness_cycles``).
     """
 
     def __init__(self, node_ids: Sequence[int], *, rated_torque: float, sync_cob_id: int) -> None:
@@ -54,6 +58,7 @@ class CommandFrames:
         self.permille_per_nm = 1000.0 / rated_torque
         self.controlword = [CW_SHUTDOWN] * self.n
         self.torque = [0] * self.n
+        self.counter = 0
         self.rpdo = [can.Message(arbitration_id=pr.COB_RPDO1 + nid, data=bytearray(self.codec.size),
                                  is_extended_id=False) for nid in node_ids]
         self.sync = can.Message(arbitration_id=sync_cob_id, data=b"", is_extended_id=False)
@@ -77,10 +82,12 @@ class CommandFrames:
             tq[i] = 0
 
     def pack(self) -> list[can.Message]:
-        """The RPDO1 frames, packed with the current controlwords and torques (RT-safe; reused buffers)."""
+        """The RPDO1 frames, packed with the current controlwords and torques and the next master cycle
+        counter (RT-safe; reused buffers)."""
         pack, cw, tq = self.codec.pack_into, self.controlword, self.torque
+        self.counter = counter = (self.counter + 1) & 0xFF
         for i, msg in enumerate(self.rpdo):
-            pack(msg.data, 0, cw[i], tq[i])
+            pack(msg.data, 0, cw[i], tq[i], counter)
         return self.rpdo
 
 

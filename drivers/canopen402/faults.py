@@ -28,7 +28,7 @@ import numpy as np
 
 from drivers.base import EV_EMCY, EV_FAULT, EV_HEARTBEAT, EV_INFO, EV_MISSED, EV_TIMEOUT
 from drivers.canopen402.codec import NOTICE_HEARTBEAT
-from drivers.canopen402.protocol import NMT_OPERATIONAL
+from drivers.canopen402.protocol import EMCY_NAMES, NMT_OPERATIONAL
 from drivers.canopen402.state402 import S402, is_fault, state_of
 
 if TYPE_CHECKING:
@@ -82,8 +82,9 @@ def detect(samples: Samples, faulted: np.ndarray, now: float, enabled: bool, lim
                 found.append(Finding(i, EV_HEARTBEAT, f"node {ids[i]} NMT state {value} (not operational)", True))
         elif value:
             down[i] = True
-            found.append(Finding(i, EV_EMCY, f"node {ids[i]} EMCY error code 0x{value:04X} register 0x{extra:02X}",
-                                 True))
+            name = EMCY_NAMES.get(value)
+            found.append(Finding(i, EV_EMCY, f"node {ids[i]} EMCY error code 0x{value:04X} register 0x{extra:02X}"
+                                 + (f" ({name})" if name else ""), True))
         else:
             found.append(Finding(i, EV_INFO, f"node {ids[i]} EMCY error reset", False))
     status, stale = samples.status.tolist(), samples.stale

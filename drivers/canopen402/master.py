@@ -12,7 +12,15 @@ One cycle (RT-safe)::
              drain the receive queue (waiting at most drives.read_timeout for
              missing TPDOs) into the decoder; staleness and velocity per drive;
              detect() -> Feedback.fault, events, FAULT
-    write(u): RPDO1 (controlword 0x000F, target torque) per drive, then SYNC
+    write(u): RPDO1 (controlword 0x000F, target torque, master cycle counter) per drive, then SYNC
+
+configure() ends with one SYNC whose TPDOs it awaits (up to drives.boot_timeout), so the
+first read() knows every drive's state even when the drives answer slowly. It also sets the
+drives' self-protection up (:mod:`drivers.canopen402.setup`): from the first RPDO in OPERATION
+ENABLED, a drive that gets no RPDO or SYNC for drives.command_timeout, or drives.liveness_cycles
+SYNCs with an unchanged master cycle counter, quick-stops by itself (EMCY 0x8250 / 0x8100 /
+0xFF01, reported here as a fault). So after activate() the master must keep cycling: every
+read() without a write() sends its own RPDOs and SYNC.
 
 RT-safe here means no I/O beyond the bus frames, no locks, no logging; python-can
 allocates one Message per received frame, and a fault's event text is formatted
@@ -121,6 +129,34 @@ class CiA402DriveSet(DriveSet):
         self._drain_all()
         self._in.heartbeats_seen(self._clock())
         self._out.set_controlword(CW_SHUTDOWN)
+        try:
+            self._prime()
+        except BaseException:
+            self._shutdown()
+            raise
+
+    def _prime(self) -> None:
+        """The end of configure(): one SYNC whose TPDOs are awaited (up to ``drives.boot_timeout``), so
+        that every drive's feedback is known before the first read() - also from drives that answer a
+        SYNC slower than ``drives.read_timeout`` (emulated drives in another process, a loaded host)."""
+        bus = self._open_bus()
+        self._out.zero_torque()
+        self._send_cycle(bus)
+        self._pending = False
+        dec = self._in
+        dec.begin()
+        deadline = time.monotonic() + self.cfg.boot_timeout
+        while not dec.all_fresh():
+            left = deadline - time.monotonic()
+            msg = bus.recv(left) if left > 0.0 else None
+            if msg is None:
+                missing = [nid for nid, ok in zip(self.node_ids, dec.samples.fresh) if not ok]
+                raise DriveTimeoutError(f"nodes {missing} sent no TPDO after a SYNC within drives.boot_timeout="
+                                        f"{self.cfg.boot_timeout:g} s (drives.channel={self.cfg.channel})")
+            self.frames_received += 1
+            dec.decode(msg)
+        dec.end()
+        dec.reset(self._clock())
 
     # ------------------------------------------------------------------ 402 sequences (not RT)
     def _sequence(self, target: S402, what: str) -> None:

@@ -8,10 +8,12 @@ The cyclic mapping the master configures (bytes little endian, CiA 301)::
 
     frame   COB-ID        bytes  content
     SYNC    0x080         0      (no data)          COB-IDs and NMT codes: :mod:`drivers.canopen402.protocol`
-    RPDO1   0x200+node    4      0-1 controlword 0x6040 u16 | 2-3 target torque 0x6071 i16 (1/1000 of 0x6076)
+    RPDO1   0x200+node    5      0-1 controlword 0x6040 u16 | 2-3 target torque 0x6071 i16 (1/1000 of 0x6076)
+                                 | 4 master cycle counter 0x2000 u8 (+1 per RPDO the master packs, mod 256)
     TPDO1   0x180+node    8      0-1 statusword 0x6041 u16 | 2-5 position actual 0x6064 i32 (counts)
                                  | 6-7 torque actual 0x6077 i16 (1/1000 of 0x6076)
-    EMCY    0x080+node    8      0-1 error code u16 | 2 error register 0x1001 u8 | 3-7 manufacturer (0)
+    EMCY    0x080+node    8      0-1 error code u16 | 2 error register 0x1001 u8 | 3-4 statusword 0x6041
+                                 after the reaction u16 (manufacturer-specific) | 5-7 zero
     HB      0x700+node    1      NMT state (0 boot-up, 4 stopped, 5 operational, 127 pre-operational)
     NMT     0x000         2      command, node id (0 = all)
     SDO     0x600+node / 0x580+node (configuration only)
@@ -20,6 +22,26 @@ Both PDOs use transmission type 1 (synchronous, every SYNC). Power-on
 defaults of the device differ on purpose (RPDO1 = controlword + mode of
 operation, TPDO1 = statusword + mode display) so that a master must really
 configure the mapping by SDO.
+
+Self-protection of the drive (CiA 301 / 402), configured by the master, off at power-on::
+
+    0x1006        communication cycle period u32 us (the SYNC period)
+    0x1400 sub 5  RPDO1 event timer u16 ms: deadline monitoring of the RPDO (drives.command_timeout);
+                  0 = off. Armed by the first RPDO1 after NMT start. While OPERATION ENABLED: no
+                  RPDO1 within it -> EMCY 0x8250 (RPDO timeout); RPDOs but no SYNC within it ->
+                  EMCY 0x8100 (SYNC timeout; the synchronous RPDO is never applied)
+    0x2000 sub 0  master cycle counter u8, RPDO-mappable (manufacturer-specific): the master
+                  increments it in every RPDO1 it packs
+    0x2001 sub 0  master liveness limit u8 SYNCs (manufacturer-specific; drives.liveness_cycles);
+                  0 = off. While OPERATION ENABLED with 0x2000 mapped: this many consecutive SYNCs
+                  with an unchanged counter (a SYNC producer running on while the master's control
+                  loop is stuck) -> EMCY 0xFF01
+    0x6007        abort connection option code i16: the reaction to the three failures above
+                  (0 none, 1 fault, 2 disable voltage, 3 quick stop; the master writes 3, and quick
+                  stop option code 0x605A = 2 ends it in SWITCH ON DISABLED); torque is off at once
+
+EMCY codes: :mod:`drivers.canopen402.protocol` (``EMCY_*``); error register 0x11 (generic + communication)
+for the three supervision errors.
 """
 from __future__ import annotations
 
@@ -44,6 +66,9 @@ RPDO_COMM = 0x1400
 RPDO_MAP = 0x1600
 TPDO_COMM = 0x1800
 TPDO_MAP = 0x1A00
+MASTER_COUNTER = 0x2000         # manufacturer-specific: master cycle counter (liveness), u8, RPDO-mappable
+LIVENESS_LIMIT = 0x2001         # manufacturer-specific: SYNCs with an unchanged 0x2000 before the reaction, u8
+ABORT_CONNECTION = 0x6007
 ERROR_CODE = 0x603F
 CONTROLWORD = 0x6040
 STATUSWORD = 0x6041
@@ -61,6 +86,8 @@ SUPPORTED_MODES = 0x6502
 
 COMMUNICATION_AREA = range(0x1000, 0x2000)   # CiA 301 communication profile objects (reset by NMT)
 PDO_MAP_OFFSET = RPDO_MAP - RPDO_COMM        # mapping record index = communication record index + this
+PDO_INHIBIT_TIME = 3            # sub-index of a PDO communication record: inhibit time u16 (100 us)
+PDO_EVENT_TIMER = 5             # sub-index: event timer u16 ms (RPDO: deadline monitoring)
 
 MODE_NONE = 0                   # no mode of operation selected (power-on)
 MODE_CST = 10                   # cyclic synchronous torque
@@ -69,7 +96,8 @@ DEVICE_TYPE_SERVO = (2 << 16) | DEVICE_PROFILE_402   # bits 16-23 = 2: servo dri
 N_PDO = 2                       # RPDO1..2 and TPDO1..2 exist
 
 #: The documented cyclic mapping: (index, subindex, bits) per entry, in frame order.
-RPDO1_MAPPING: tuple[tuple[int, int, int], ...] = ((CONTROLWORD, 0, 16), (TARGET_TORQUE, 0, 16))
+RPDO1_MAPPING: tuple[tuple[int, int, int], ...] = ((CONTROLWORD, 0, 16), (TARGET_TORQUE, 0, 16),
+                                                    (MASTER_COUNTER, 0, 8))
 TPDO1_MAPPING: tuple[tuple[int, int, int], ...] = ((STATUSWORD, 0, 16), (POSITION_ACTUAL, 0, 32),
                                                     (TORQUE_ACTUAL, 0, 16))
 #: Power-on defaults of the device (not what the master uses).
@@ -79,9 +107,9 @@ TPDO1_DEFAULT = ((STATUSWORD, 0, 16), (MODE_DISPLAY, 0, 8))
 #: struct code of each PDO-mappable object (little endian applied by the format prefix).
 PDO_CODES: dict[int, str] = {CONTROLWORD: "H", STATUSWORD: "H", MODE: "b", MODE_DISPLAY: "b",
                              POSITION_ACTUAL: "i", VELOCITY_ACTUAL: "i", TARGET_TORQUE: "h",
-                             TORQUE_ACTUAL: "h"}
-_BITS = {"H": 16, "h": 16, "b": 8, "i": 32}
-RPDO_MAPPABLE = (CONTROLWORD, TARGET_TORQUE, MODE)
+                             TORQUE_ACTUAL: "h", MASTER_COUNTER: "B"}
+_BITS = {"H": 16, "h": 16, "b": 8, "B": 8, "i": 32}
+RPDO_MAPPABLE = (CONTROLWORD, TARGET_TORQUE, MODE, MASTER_COUNTER)
 TPDO_MAPPABLE = (STATUSWORD, POSITION_ACTUAL, VELOCITY_ACTUAL, TORQUE_ACTUAL, MODE_DISPLAY)
 
 
@@ -134,9 +162,11 @@ def _pdo_objects(od: canopen.ObjectDictionary, comm: int, mapping: int, cob_base
     """One PDO's communication record and mapping array."""
     cob = (cob_base + node_id) | (0 if enabled else pr.PDO_DISABLED)
     od.add_object(_record(f"{kind} communication parameter {(comm & 0xFF) + 1}", comm, [
-        _var("Highest sub-index supported", comm, 0, odm.UNSIGNED8, "const", 2),
+        _var("Highest sub-index supported", comm, 0, odm.UNSIGNED8, "const", PDO_EVENT_TIMER),
         _var("COB-ID", comm, 1, odm.UNSIGNED32, "rw", cob),
         _var("Transmission type", comm, 2, odm.UNSIGNED8, "rw", pr.TRANS_SYNC_EVERY),
+        _var("Inhibit time", comm, PDO_INHIBIT_TIME, odm.UNSIGNED16, "rw", 0, unit="100 us"),
+        _var("Event timer", comm, PDO_EVENT_TIMER, odm.UNSIGNED16, "rw", 0, unit="ms"),
     ]))
     arr = ODRecord(f"{kind} mapping parameter {(mapping & 0xFF) + 1}", mapping)
     arr.add_member(_var("Number of mapped objects", mapping, 0, odm.UNSIGNED8, "rw", len(defaults)))
@@ -157,7 +187,7 @@ def build_od(node_id: int, *, rated_torque: float = 0.25, counts_per_rev: int = 
     od.node_id = node_id
     info = od.device_information
     info.vendor_name, info.product_name = "rtctrl", "emulated CiA 402 torque drive"
-    info.nr_of_RXPDO = info.nr_of_TXPDO = N_PDO
+    info.nr_of_RXPDO = info.nr_of_TXPDO = N_PDO     # type: ignore[assignment]  # canopen annotates bool
     U8, U16, U32, I8, I16, I32 = (odm.UNSIGNED8, odm.UNSIGNED16, odm.UNSIGNED32, odm.INTEGER8,
                                   odm.INTEGER16, odm.INTEGER32)
     for v in (
@@ -169,6 +199,9 @@ def build_od(node_id: int, *, rated_torque: float = 0.25, counts_per_rev: int = 
         _var("Error code", ERROR_CODE, 0, U16, "ro", 0),
         _var("Controlword", CONTROLWORD, 0, U16, "rw", 0, True),
         _var("Statusword", STATUSWORD, 0, U16, "ro", 0, True),
+        _var("Master cycle counter", MASTER_COUNTER, 0, U8, "rw", 0, True),
+        _var("Master liveness limit", LIVENESS_LIMIT, 0, U8, "rw", 0, unit="SYNCs"),
+        _var("Abort connection option code", ABORT_CONNECTION, 0, I16, "rw", pr.ABORT_FAULT),
         _var("Quick stop option code", QUICK_STOP_OPTION, 0, I16, "rw", state402.QS_OPTION_RAMP_TO_DISABLED),
         _var("Modes of operation", MODE, 0, I8, "rw", MODE_NONE, True),
         _var("Modes of operation display", MODE_DISPLAY, 0, I8, "ro", MODE_NONE, True),

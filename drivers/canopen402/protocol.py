@@ -55,12 +55,35 @@ TRANS_SYNC_MAX = 240            # 1..240: synchronous, every n-th SYNC (above: e
 PDO_MAX_BITS = 64               # classic CAN: 8 data bytes
 
 # --------------------------------------------------------------------------- EMCY
+# Frame (8 bytes): 0-1 error code u16 | 2 error register 0x1001 u8 | 3-7 manufacturer-specific
+# (our drives: 3-4 statusword 0x6041 after the reaction, u16; 5-7 zero).
 EMCY_NO_ERROR = 0x0000          # error reset / no error
 EMCY_OVER_CURRENT = 0x2310      # continuous over-current (device side)
+EMCY_COMMUNICATION = 0x8100     # communication, generic; our drives: SYNC timeout (RPDOs arrive, no SYNC
+#                                 applies them within the RPDO1 event timer), as CANopenNode reports it
 EMCY_PDO_LENGTH = 0x8210        # PDO not processed due to length error
+EMCY_RPDO_TIMEOUT = 0x8250      # RPDO timeout: no RPDO1 within its event timer 0x1400 sub 5 (deadline monitoring)
+EMCY_LIVENESS = 0xFF01          # manufacturer-specific: master cycle counter 0x2000 unchanged for 0x2001 SYNCs
 ERR_REG_GENERIC = 0x01          # error register 0x1001 bit 0
 ERR_REG_CURRENT = 0x02          # error register 0x1001 bit 1
 ERR_REG_COMMUNICATION = 0x10    # error register 0x1001 bit 4
+
+#: names of the error codes above (event texts)
+EMCY_NAMES: dict[int, str] = {
+    EMCY_OVER_CURRENT: "continuous over-current",
+    EMCY_COMMUNICATION: "SYNC timeout",
+    EMCY_PDO_LENGTH: "PDO length error",
+    EMCY_RPDO_TIMEOUT: "RPDO timeout",
+    EMCY_LIVENESS: "master cycle counter stuck",
+}
+
+# --------------------------------------------------------------------------- CiA 402 abort connection
+#: Abort connection option code 0x6007: the drive's reaction to a communication failure (RPDO / SYNC
+#: timeout, stuck master cycle counter) while OPERATION ENABLED.
+ABORT_NO_ACTION = 0
+ABORT_FAULT = 1                 # fault signal: FAULT REACTION ACTIVE -> FAULT (the CiA 402 power-on default)
+ABORT_DISABLE_VOLTAGE = 2       # -> SWITCH ON DISABLED
+ABORT_QUICK_STOP = 3            # quick stop, then as quick stop option code 0x605A says (what the master writes)
 
 # --------------------------------------------------------------------------- SDO abort codes
 ABORT_NOT_MAPPABLE = 0x06040041  # object cannot be mapped to the PDO

@@ -6,18 +6,20 @@ SDO through ``RemoteNode`` with our object dictionary. Per node,
 :func:`setup_node` checks the device type (CiA 402), the motor rated torque
 0x6076 and the encoder resolution 0x608F against ``drives.rated_torque`` /
 ``drives.counts_per_rev``; writes the heartbeat producer time 0x1017, COB-ID
-SYNC 0x1005, cycle period 0x1006, quick stop option 0x605A = 2, max torque
-0x6072 (the torque limit), mode of operation 0x6060 = 10 (cyclic synchronous
-torque; 0x6061 read back); maps RPDO1 / TPDO1 as in
-:mod:`drivers.canopen402.objects` (transmission type 1, RPDO2 / TPDO2
-disabled) with ``PdoMap.save()`` and reads the mapping back. At the end the
+SYNC 0x1005, cycle period 0x1006 (the control period in us), quick stop option
+0x605A = 2, abort connection option 0x6007 = 3 (quick stop), master liveness
+limit 0x2001 (``drives.liveness_cycles``), max torque 0x6072 (the torque limit),
+mode of operation 0x6060 = 10 (cyclic synchronous torque; 0x6061 read back);
+maps RPDO1 / TPDO1 as in :mod:`drivers.canopen402.objects` (transmission type 1,
+RPDO1 event timer 0x1400 sub 5 = ``drives.command_timeout`` in ms, RPDO2 / TPDO2
+disabled) with ``PdoMap.save()`` and reads the mapping and the event timer back. At the end the
 canopen notifier thread is stopped: the master's cyclic path owns the bus.
 """
 from __future__ import annotations
 
 import threading
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import can
 import canopen
@@ -34,13 +36,46 @@ if TYPE_CHECKING:
 _NOTIFIER_CYCLE = 0.01
 
 
+#: Bus options per python-can interface. ``udp_multicast`` (CAN frames as UDP datagrams to the multicast
+#: group ``drives.channel``, between processes): time to live 0, so that no frame ever leaves the host
+#: (looped back to the local members only, never sent on a network); inside a private network namespace
+#: it needs the loopback up and a multicast route on it (see :mod:`rtctrl.commands.emulate`).
+BUS_OPTIONS: dict[str, dict[str, Any]] = {"udp_multicast": {"hop_limit": 0}}
+
+
+def bus_options(interface: str) -> dict[str, Any]:
+    """The extra python-can ``Bus`` arguments for ``interface`` (:data:`BUS_OPTIONS`)."""
+    return dict(BUS_OPTIONS.get(interface, {}))
+
+
+def multicast_source(group: str, port: int = 43113) -> str | None:
+    """The local address this host would send datagrams to multicast ``group`` from, when that is not
+    the loopback (None: loopback only, or no route at all). Our udp_multicast frames never leave the
+    host (time to live 0), but joining the group on a real interface announces the membership (IGMP)
+    on that network: a private network namespace with the route on ``lo`` avoids even that."""
+    import ipaddress
+    import socket
+
+    try:
+        family, _type, _proto, _name, address = socket.getaddrinfo(group, port, type=socket.SOCK_DGRAM)[0]
+        with socket.socket(family, socket.SOCK_DGRAM) as sock:
+            sock.connect(address)
+            local = ipaddress.ip_address(sock.getsockname()[0])
+    except (OSError, ValueError):
+        return None
+    return None if local.is_loopback or local.is_unspecified else str(local)
+
+
 def open_bus(settings: DrivesConfig) -> can.BusABC:
     """The python-can bus of ``drives.interface`` / ``drives.channel``; :class:`DriveError` if it cannot open."""
     try:
-        return can.Bus(interface=settings.interface, channel=settings.channel, bitrate=settings.bitrate)
+        return can.Bus(interface=settings.interface, channel=settings.channel, bitrate=settings.bitrate,
+                       **bus_options(settings.interface))
     except (can.CanError, OSError, ValueError, ImportError) as exc:
+        hint = (" (udp_multicast needs msgpack and a multicast route, e.g. `ip route add 224.0.0.0/4 dev lo` "
+                "in a private network namespace)" if settings.interface == "udp_multicast" else "")
         raise DriveError(f"cannot open CAN bus drives.interface={settings.interface} "
-                         f"drives.channel={settings.channel}: {exc}") from None
+                         f"drives.channel={settings.channel}: {exc}{hint}") from None
 
 
 def configure_drives(bus: can.BusABC, settings: DrivesConfig, *, period: float, max_torque_permille: int) -> None:
@@ -118,21 +153,25 @@ def setup_node(node: canopen.RemoteNode, nid: int, settings: DrivesConfig, *, pe
     sdo[ob.COB_ID_SYNC].raw = settings.sync_cob_id
     sdo[ob.CYCLE_PERIOD].raw = round(period * 1e6)
     sdo[ob.QUICK_STOP_OPTION].raw = QS_OPTION_RAMP_TO_DISABLED     # quick stop -> SWITCH ON DISABLED once stopped
+    sdo[ob.ABORT_CONNECTION].raw = pr.ABORT_QUICK_STOP             # RPDO / SYNC timeout, stuck master: quick stop
+    sdo[ob.LIVENESS_LIMIT].raw = settings.liveness_cycles
     sdo[ob.MAX_TORQUE].raw = max_torque_permille
     sdo[ob.MODE].raw = ob.MODE_CST
     if sdo[ob.MODE_DISPLAY].raw != ob.MODE_CST:
         raise DriveError(f"node {nid} did not enter mode 10 (cyclic synchronous torque): 0x6061 = "
                          f"{sdo[ob.MODE_DISPLAY].raw}")
-    for pdos, number, cob, mapping in ((node.rpdo, 1, pr.COB_RPDO1 + nid, ob.RPDO1_MAPPING),
-                                       (node.tpdo, 1, pr.COB_TPDO1 + nid, ob.TPDO1_MAPPING),
-                                       (node.rpdo, 2, pr.COB_RPDO2 + nid, ()),
-                                       (node.tpdo, 2, pr.COB_TPDO2 + nid, ())):
+    timeout_ms = round(settings.command_timeout * 1000)
+    for pdos, number, cob, mapping, timer in ((node.rpdo, 1, pr.COB_RPDO1 + nid, ob.RPDO1_MAPPING, timeout_ms),
+                                              (node.tpdo, 1, pr.COB_TPDO1 + nid, ob.TPDO1_MAPPING, None),
+                                              (node.rpdo, 2, pr.COB_RPDO2 + nid, (), None),
+                                              (node.tpdo, 2, pr.COB_TPDO2 + nid, (), None)):
         pdo = pdos[number]
         pdo.clear()
         for index, sub, _bits in mapping:
             pdo.add_variable(index, sub)
         pdo.cob_id = cob
         pdo.trans_type = pr.TRANS_SYNC_EVERY
+        pdo.event_timer = timer                                     # RPDO1: deadline monitoring (ms)
         pdo.enabled = bool(mapping)
         pdo.save()
     for pdos, mapping in ((node.rpdo, ob.RPDO1_MAPPING), (node.tpdo, ob.TPDO1_MAPPING)):
@@ -140,3 +179,7 @@ def setup_node(node: canopen.RemoteNode, nid: int, settings: DrivesConfig, *, pe
         got = tuple((v.index, v.subindex, v.length) for v in pdos[1].map)
         if got != mapping or not pdos[1].enabled or pdos[1].trans_type != pr.TRANS_SYNC_EVERY:
             raise DriveError(f"node {nid}: PDO mapping read back as {got}, expected {mapping}")
+    timer_back = sdo[ob.RPDO_COMM][ob.PDO_EVENT_TIMER].raw
+    if timer_back != timeout_ms:
+        raise DriveError(f"node {nid}: RPDO1 event timer 0x1400 sub 5 read back as {timer_back} ms, expected "
+                         f"{timeout_ms} ms (drives.command_timeout)")

@@ -53,7 +53,7 @@ def aniso_norm_sdp(A, B=None, C=None, D=None, a: float | None = None, *, solver:
     perf = lmi.performance_lmis(a, sys.m, P, P @ Ad, P @ sys.B, sys.C, sys.D, eps=eps, delta=delta)
     prob = cp.Problem(cp.Minimize(perf.gamma2), perf.constraints)
     si = lmi.solve(prob, solver, t0, solver_options)
-    if si.status not in USABLE:
+    if si.status not in USABLE or si.value is None:
         return SdpNormResult(None, None, si.status, si.solve_time, si.total_time)
     eta = None if perf.eta is None else float(val(perf.eta))
     return SdpNormResult(math.sqrt(max(si.value, 0.0)), eta, si.status, si.solve_time,

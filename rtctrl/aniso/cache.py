@@ -47,7 +47,7 @@ def save(cache_dir: str | Path, key: str, arrays: dict[str, np.ndarray], meta: d
     meta = dict(meta, key=key, arrays={k: list(np.shape(v)) for k, v in arrays.items()})
     try:
         npz.parent.mkdir(parents=True, exist_ok=True)
-        for target, write in ((npz, lambda f: np.savez(f, **arrays)),
+        for target, write in ((npz, lambda f: np.savez(f, allow_pickle=True, **arrays)),
                               (js, lambda f: f.write(json.dumps(meta, indent=1, sort_keys=True).encode()))):
             fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
             try:

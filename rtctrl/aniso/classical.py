@@ -87,8 +87,8 @@ def kalman(plant: GeneralizedPlant) -> KalmanFilter:
 
     Needs D_ywD_ywᵀ ≻ 0 (every measurement noisy).
     """
-    plant.require_measurement("kalman")
-    A, Bw, C, Dy = plant.A, plant.B_w, plant.C_y, plant.D_yw
+    C, Dy = plant.measurement("kalman")
+    A, Bw = plant.A, plant.B_w
     V = Dy @ Dy.T
     if np.min(np.linalg.eigvalsh(V)) <= 1e-14 * max(1.0, np.max(np.abs(V))):
         raise DesignError("kalman: D_yw D_ywᵀ must be positive definite (every measurement noisy)")
@@ -97,5 +97,6 @@ def kalman(plant: GeneralizedPlant) -> KalmanFilter:
     H = np.linalg.solve(Wy.T, (A @ Sig @ C.T + Bw @ Dy.T).T).T
     G = None
     if plant.C_e is not None:
-        G = np.linalg.solve(Wy.T, (plant.C_e @ Sig @ C.T + plant.D_ew @ Dy.T).T).T
+        C_e, D_ew, _ = plant.estimated_output("kalman")
+        G = np.linalg.solve(Wy.T, (C_e @ Sig @ C.T + D_ew @ Dy.T).T).T
     return KalmanFilter(H, G, Sig, Wy)

@@ -107,7 +107,7 @@ def _split(A, B, C, D, extra):
     return as_system(A, B, C, D), extra
 
 
-def freqresp(sys: StateSpace, omega: np.ndarray) -> np.ndarray:
+def freqresp(sys: StateSpace, omega: float | np.ndarray) -> np.ndarray:
     """F(e^{iω}) for every ω in ``omega`` (rad/sample): complex array (len(ω), p, m)."""
     omega = np.atleast_1d(np.asarray(omega, dtype=float))
     A, B, C, D = sys.arrays()

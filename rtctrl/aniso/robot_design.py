@@ -36,7 +36,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
@@ -232,8 +232,10 @@ def _solve(problem: str, kind: str, a: float, plant: GeneralizedPlant, d: Design
     """Run the attempts until one passes; returns (result, ProblemRecord)."""
     from rtctrl.aniso import synthesis as syn
 
-    fn = {"reference": syn.synthesize_state_feedback, "output_feedback": syn.synthesize_output_feedback,
-          "filter": syn.synthesize_filter}[problem]
+    synthesizers: dict[str, Callable[..., Any]] = {
+        "reference": syn.synthesize_state_feedback, "output_feedback": syn.synthesize_output_feedback,
+        "filter": syn.synthesize_filter}
+    fn = synthesizers[problem]
     scaling = ("kalman" if problem == "filter" else "h2") if d.scaling else None
     rejected: list[str] = []
     t0 = time.perf_counter()
@@ -285,6 +287,7 @@ def _design_all(d: DesignConfig, plant: GeneralizedPlant, progress: Progress) ->
     t0 = time.perf_counter()
     Ts = _period(plant)
     kf = kalman(plant)
+    C_y, _ = plant.measurement("design_all")
     wgt = _filter_weight(plant, kf, d.estimated)
     plant_f = plant.replace(C_e=wgt[:, None] * plant.C_e, D_ew=wgt[:, None] * plant.D_ew,
                             D_eu=wgt[:, None] * plant.D_eu)
@@ -292,8 +295,8 @@ def _design_all(d: DesignConfig, plant: GeneralizedPlant, progress: Progress) ->
     for kind in KINDS:
         a = {"h2": 0.0, "hinf": math.inf, "ha": float(d.a)}[kind]
         sf, rec = _solve("reference", kind, a, plant, d, Ts, progress)
-        K_r = reference_gain(plant.A, plant.B_u, plant.C_y, sf.K)
-        refs[kind] = ReferenceDesign(sf.K, K_r, dc_gain(plant.A, plant.B_u, plant.C_y, sf.K) @ K_r, rec)
+        K_r = reference_gain(plant.A, plant.B_u, C_y, sf.K)
+        refs[kind] = ReferenceDesign(sf.K, K_r, dc_gain(plant.A, plant.B_u, C_y, sf.K) @ K_r, rec)
         of, rec = _solve("output_feedback", kind, a, plant, d, Ts, progress)
         ofs[kind] = OutputFeedbackDesign(of.A_c, of.B_c, of.C_c, of.D_c, rec)
         fl, rec = _solve("filter", kind, a, plant_f, d, Ts, progress)

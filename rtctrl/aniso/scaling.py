@@ -27,6 +27,7 @@ import numpy as np
 from rtctrl.aniso.classical import kalman, lqr
 from rtctrl.aniso.norms import dlyap, h2_norm
 from rtctrl.aniso.statespace import GeneralizedPlant, ShapeError, require_stable
+from rtctrl.errors import DesignError
 
 
 @dataclass(frozen=True)
@@ -60,13 +61,14 @@ def scale_plant(plant: GeneralizedPlant, sc: Scaling) -> GeneralizedPlant:
               B_u=Ti[:, None] * plant.B_u * S, C_z=sc.s_z * plant.C_z * T,
               D_zw=sc.s_z * plant.D_zw, D_zu=sc.s_z * plant.D_zu * S)
     if plant.C_y is not None:
+        C_y, D_yw = plant.measurement("scale_plant")
         Sy = np.ones(plant.p_y) if sc.S_y is None else np.asarray(sc.S_y, float)
         if Sy.shape != (plant.p_y,):
             raise ShapeError(f"scaling: S_y must have shape ({plant.p_y},), got {Sy.shape}")
-        ch.update(C_y=(plant.C_y * T) / Sy[:, None], D_yw=plant.D_yw / Sy[:, None])
+        ch.update(C_y=(C_y * T) / Sy[:, None], D_yw=D_yw / Sy[:, None])
     if plant.C_e is not None:
-        ch.update(C_e=sc.s_e * plant.C_e * T, D_ew=sc.s_e * plant.D_ew,
-                  D_eu=sc.s_e * plant.D_eu * S)
+        C_e, D_ew, D_eu = plant.estimated_output("scale_plant")
+        ch.update(C_e=sc.s_e * C_e * T, D_ew=sc.s_e * D_ew, D_eu=sc.s_e * D_eu * S)
     return plant.replace(**ch)
 
 
@@ -102,11 +104,13 @@ def kalman_scaling(plant: GeneralizedPlant) -> Scaling:
     T_x = √diag Σ (prediction error spread), S_y = √diag W_y (innovation spread),
     s_e = 1/(‖T_e‖₂/√m_w) of the Kalman error system (needs C_e).
     """
-    plant.require_estimated_output("kalman_scaling")
+    C_y, D_yw = plant.measurement("kalman_scaling")
+    C_e, D_ew, _ = plant.estimated_output("kalman_scaling")
     kf = kalman(plant)
     H, G = kf.H, kf.G
-    err = (plant.A - H @ plant.C_y, plant.B_w - H @ plant.D_yw,
-           plant.C_e - G @ plant.C_y, plant.D_ew - G @ plant.D_yw)
+    if G is None:  # cannot happen: kalman() computes G whenever the plant has C_e
+        raise DesignError("kalman_scaling: the Kalman filter has no estimated-output gain G")
+    err = (plant.A - H @ C_y, plant.B_w - H @ D_yw, C_e - G @ C_y, D_ew - G @ D_yw)
     g2 = h2_norm(*err) / math.sqrt(plant.m_w)
     return Scaling(_positive(np.diag(kf.Sigma)), np.ones(plant.m_u), _positive(np.diag(kf.W_y)),
                    s_z=1.0, s_e=1.0 / g2 if g2 > 0 else 1.0)

@@ -71,30 +71,31 @@ def require_stable(A: np.ndarray, what: str = "system") -> float:
     return rho
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class StateSpace:
     """Discrete-time LTI system ``x⁺ = A x + B w, z = C x + D w``.
 
-    Shapes: A (n, n), B (n, m), C (p, n), D (p, m); D defaults to zeros.
-    ``dt`` is the sample period in seconds (information only; None = unspecified).
+    Shapes: A (n, n), B (n, m), C (p, n), D (p, m); D defaults to zeros (the
+    attribute is always an array). ``dt`` is the sample period in seconds
+    (information only; None = unspecified).
     """
 
     A: np.ndarray
     B: np.ndarray
     C: np.ndarray
-    D: np.ndarray | None = None
+    D: np.ndarray
     dt: float | None = None
 
-    def __post_init__(self) -> None:
-        A = as_matrix("A", self.A, (None, None))
-        n = A.shape[0]
-        if A.shape[1] != n:
-            raise ShapeError(f"A: expected a square matrix, got {_fmt(A.shape)}")
-        B = as_matrix("B", self.B, (n, None))
-        C = as_matrix("C", self.C, (None, n))
-        D = np.zeros((C.shape[0], B.shape[1])) if self.D is None else self.D
-        D = as_matrix("D", D, (C.shape[0], B.shape[1]))
-        for name, val in (("A", A), ("B", B), ("C", C), ("D", D)):
+    def __init__(self, A: object, B: object, C: object, D: object | None = None, dt: float | None = None) -> None:
+        # the dataclass's own __init__ with D optional: validated, read-only float arrays
+        A_ = as_matrix("A", A, (None, None))
+        n = A_.shape[0]
+        if A_.shape[1] != n:
+            raise ShapeError(f"A: expected a square matrix, got {_fmt(A_.shape)}")
+        B_ = as_matrix("B", B, (n, None))
+        C_ = as_matrix("C", C, (None, n))
+        D_ = as_matrix("D", np.zeros((C_.shape[0], B_.shape[1])) if D is None else D, (C_.shape[0], B_.shape[1]))
+        for name, val in (("A", A_), ("B", B_), ("C", C_), ("D", D_), ("dt", dt)):
             object.__setattr__(self, name, val)
 
     @property
@@ -131,24 +132,25 @@ def as_system(A, B=None, C=None, D=None) -> StateSpace:
 _PLANT_FIELDS = ("A", "B_w", "B_u", "C_z", "D_zw", "D_zu", "C_y", "D_yw", "C_e", "D_ew", "D_eu")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class GeneralizedPlant:
     """Generalised plant for synthesis (see the module docstring for the equations).
 
     Shapes: A (n, n), B_w (n, m_w), B_u (n, m_u), C_z (p_z, n), D_zw (p_z, m_w),
     D_zu (p_z, m_u), C_y (p_y, n), D_yw (p_y, m_w), C_e (p_e, n), D_ew (p_e, m_w),
-    D_eu (p_e, m_u). The D matrices default to zeros. The measurement (C_y) is
-    needed only for output feedback and filtering, the estimated output (C_e)
-    only for filtering; when absent they are None.
-    ``dt`` is the sample period in seconds (information only).
+    D_eu (p_e, m_u). The D matrices default to zeros (D_zw, D_zu are always
+    arrays). The measurement (C_y) is needed only for output feedback and
+    filtering, the estimated output (C_e) only for filtering; when absent they
+    (and their D matrices) are None: :meth:`measurement` / :meth:`estimated_output`
+    return them or raise. ``dt`` is the sample period in seconds (information only).
     """
 
     A: np.ndarray
     B_w: np.ndarray
     B_u: np.ndarray
     C_z: np.ndarray
-    D_zw: np.ndarray | None = None
-    D_zu: np.ndarray | None = None
+    D_zw: np.ndarray
+    D_zu: np.ndarray
     C_y: np.ndarray | None = None
     D_yw: np.ndarray | None = None
     C_e: np.ndarray | None = None
@@ -156,32 +158,37 @@ class GeneralizedPlant:
     D_eu: np.ndarray | None = None
     dt: float | None = field(default=None)
 
-    def __post_init__(self) -> None:
-        A = as_matrix("A", self.A, (None, None))
-        n = A.shape[0]
-        if A.shape[1] != n:
-            raise ShapeError(f"A: expected a square matrix, got {_fmt(A.shape)}")
-        B_w = as_matrix("B_w", self.B_w, (n, None))
-        B_u = as_matrix("B_u", self.B_u, (n, None))
-        m_w, m_u = B_w.shape[1], B_u.shape[1]
-        C_z = as_matrix("C_z", self.C_z, (None, n))
-        p_z = C_z.shape[0]
-        vals = {"A": A, "B_w": B_w, "B_u": B_u, "C_z": C_z,
-                "D_zw": _or_zeros("D_zw", self.D_zw, p_z, m_w),
-                "D_zu": _or_zeros("D_zu", self.D_zu, p_z, m_u)}
-        if self.C_y is not None:
-            C_y = as_matrix("C_y", self.C_y, (None, n))
-            vals["C_y"] = C_y
-            vals["D_yw"] = _or_zeros("D_yw", self.D_yw, C_y.shape[0], m_w)
-        elif self.D_yw is not None:
+    def __init__(self, A: object, B_w: object, B_u: object, C_z: object, D_zw: object | None = None,
+                 D_zu: object | None = None, C_y: object | None = None, D_yw: object | None = None,
+                 C_e: object | None = None, D_ew: object | None = None, D_eu: object | None = None,
+                 dt: float | None = None) -> None:
+        # the dataclass's own __init__ with the D matrices optional: validated, read-only float arrays
+        A_ = as_matrix("A", A, (None, None))
+        n = A_.shape[0]
+        if A_.shape[1] != n:
+            raise ShapeError(f"A: expected a square matrix, got {_fmt(A_.shape)}")
+        B_w_ = as_matrix("B_w", B_w, (n, None))
+        B_u_ = as_matrix("B_u", B_u, (n, None))
+        m_w, m_u = B_w_.shape[1], B_u_.shape[1]
+        C_z_ = as_matrix("C_z", C_z, (None, n))
+        p_z = C_z_.shape[0]
+        vals: dict[str, object] = {
+            "A": A_, "B_w": B_w_, "B_u": B_u_, "C_z": C_z_,
+            "D_zw": _or_zeros("D_zw", D_zw, p_z, m_w), "D_zu": _or_zeros("D_zu", D_zu, p_z, m_u),
+            "C_y": None, "D_yw": None, "C_e": None, "D_ew": None, "D_eu": None, "dt": dt}
+        if C_y is not None:
+            C_y_ = as_matrix("C_y", C_y, (None, n))
+            vals["C_y"] = C_y_
+            vals["D_yw"] = _or_zeros("D_yw", D_yw, C_y_.shape[0], m_w)
+        elif D_yw is not None:
             raise ShapeError("D_yw given without C_y")
-        if self.C_e is not None:
-            C_e = as_matrix("C_e", self.C_e, (None, n))
-            p_e = C_e.shape[0]
-            vals["C_e"] = C_e
-            vals["D_ew"] = _or_zeros("D_ew", self.D_ew, p_e, m_w)
-            vals["D_eu"] = _or_zeros("D_eu", self.D_eu, p_e, m_u)
-        elif self.D_ew is not None or self.D_eu is not None:
+        if C_e is not None:
+            C_e_ = as_matrix("C_e", C_e, (None, n))
+            p_e = C_e_.shape[0]
+            vals["C_e"] = C_e_
+            vals["D_ew"] = _or_zeros("D_ew", D_ew, p_e, m_w)
+            vals["D_eu"] = _or_zeros("D_eu", D_eu, p_e, m_u)
+        elif D_ew is not None or D_eu is not None:
             raise ShapeError("D_ew / D_eu given without C_e")
         for name, val in vals.items():
             object.__setattr__(self, name, val)
@@ -211,16 +218,26 @@ class GeneralizedPlant:
     def p_e(self) -> int:
         return 0 if self.C_e is None else self.C_e.shape[0]
 
+    def measurement(self, what: str) -> tuple[np.ndarray, np.ndarray]:
+        """(C_y, D_yw); raises :class:`ShapeError` if C_y is missing (needed by ``what``)."""
+        if self.C_y is None or self.D_yw is None:
+            raise ShapeError(f"{what} needs the measurement matrices C_y (and D_yw)")
+        return self.C_y, self.D_yw
+
+    def estimated_output(self, what: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(C_e, D_ew, D_eu); raises :class:`ShapeError` if C_e is missing (needed by ``what``)."""
+        if self.C_e is None or self.D_ew is None or self.D_eu is None:
+            raise ShapeError(f"{what} needs the estimated-output matrices C_e (and D_ew, D_eu)")
+        return self.C_e, self.D_ew, self.D_eu
+
     def require_measurement(self, what: str) -> None:
         """Raise :class:`ShapeError` if C_y is missing (needed by ``what``)."""
-        if self.C_y is None:
-            raise ShapeError(f"{what} needs the measurement matrices C_y (and D_yw)")
+        self.measurement(what)
 
     def require_estimated_output(self, what: str) -> None:
         """Raise :class:`ShapeError` if C_y or C_e is missing (needed by ``what``)."""
-        self.require_measurement(what)
-        if self.C_e is None:
-            raise ShapeError(f"{what} needs the estimated-output matrices C_e (and D_ew, D_eu)")
+        self.measurement(what)
+        self.estimated_output(what)
 
     def replace(self, **changes) -> "GeneralizedPlant":
         """A copy with some matrices replaced (validated again)."""

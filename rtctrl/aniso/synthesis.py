@@ -220,7 +220,7 @@ def _solve_staged(build, solver, t0, options, eps, center, recondition=None):
     if si2.status not in USABLE:
         extra["stage2"]["message"] = si2.message
         return si, v, extra
-    extra["stage2"]["s"] = float(s_var.value)
+    extra["stage2"]["s"] = float(val(s_var))
     si2.value = float(val(v2["perf"].gamma2))
     si2.solve_time += si.solve_time
     return si2, v2, extra
@@ -294,8 +294,8 @@ def _of_problem(sp: GeneralizedPlant, a: float, eps: float, delta: float | None,
     Bb = cp.Variable((n, p_y))    # 𝐁 (or 𝐁_d: 𝐁 = δ𝐁_d)
     Cb = cp.Variable((m_u, n))
     Db = cp.Variable((m_u, p_y))
-    I = np.eye(n)
-    Pi = cp.bmat([[Y, I], [I, X]])
+    eye = np.eye(n)
+    Pi = cp.bmat([[Y, eye], [eye, X]])
     Ad, Bd = _delta_parts(A, Bu, delta)
     AA = cp.bmat([[Ad @ Y + Bd @ Cb, Ad + Bd @ Db @ Cy], [Ab, X @ Ad + Bb @ Cy]])
     Bb_full = Bb if delta is None else delta * Bb

@@ -6,9 +6,9 @@ model mismatch (:data:`rtctrl.compare.runner.MISMATCH`; ``--plant config`` keeps
 configured ``plant`` section), the configured 'S' reference and seeded disturbance,
 and writes into DIR: ``metrics.csv``, ``metrics.md``, ``run_<kind>.png`` (paper Figs.
 2-5), ``workspace.png`` (Fig. 6), ``disturbance.png`` (Fig. 7), ``summary.png`` and
-``run_info.json``; ``--tradeoff`` adds weight sweeps (``tradeoff.csv``, ``tradeoff.png``). ``--tune`` first searches the tuned-MPC weights
-(:mod:`rtctrl.compare.tuning`) on a calibration run with another seed, uses them and
-writes ``tuned.yaml``. Exit code 1 when a run ended in a safety stop.
+``run_info.json``; ``--tradeoff`` adds weight sweeps (``tradeoff.csv``, ``tradeoff.png``).
+``--tune`` first searches the tuned-MPC weights (:mod:`rtctrl.compare.tuning`) on a
+calibration run with another seed, uses them and writes ``tuned.yaml``. Exit code 1 when a run ended in a safety stop.
 """
 from __future__ import annotations
 

@@ -1,4 +1,9 @@
-"""``rtctrl recover FILE``: turn a truncated recording (writer killed) into a valid MCAP file."""
+"""``rtctrl recover FILE``: turn a truncated or damaged recording into a valid MCAP file.
+
+Prints the one-line summary, then one line per chunk, record or message left out (and per channel
+rebuilt); a file that is not MCAP, holds nothing recoverable or nothing of rtctrl is one error line
+(exit 1).
+"""
 from __future__ import annotations
 
 import argparse
@@ -19,4 +24,6 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     report = recover(args.file, args.out, compression=cfg.recording.compression)
     print(report.line())
+    for line in report.details():  # what was left out or rebuilt, one line each
+        print(line)
     return 0

@@ -1,8 +1,9 @@
 """``rtctrl run``: the controller daemon.
 
-Configures and enables the drives of ``drives.backend``, runs the reference
-trajectory under ``controller.kind`` on the real clock (absolute deadlines on
-CLOCK_MONOTONIC, see :mod:`rtctrl.loop.runner`), then leaves the drives
+Configures the drives of ``drives.backend``, passes the start-up gate (feedback-only
+cycles that measure the platform: the run's timing certificate), enables the drives,
+runs the reference trajectory under ``controller.kind`` on the real clock (absolute
+deadlines on CLOCK_MONOTONIC, see :mod:`rtctrl.loop.runner`), then leaves the drives
 disabled and prints a short summary.
 
 Recording (``--record FILE`` or ``recording.enabled``) and zenoh telemetry
@@ -11,18 +12,28 @@ memory, so that they never hold the loop's GIL.
 
 Stopping and exit codes:
 
-* SIGINT / SIGTERM: the loop ends at the next cycle boundary, the drives are
-  quick-stopped (zero torque) and disabled, the sidecar flushes the
+* SIGINT / SIGTERM / SIGHUP / SIGQUIT, at any phase (the handlers are installed
+  before the configuration is read): the loop ends at the next cycle boundary, the
+  drives are quick-stopped (zero torque) and disabled, the sidecar flushes the
   recording; exit 0. A signal during the set-up (before the loop starts) leaves
-  the drives configured but never enabled, writes no summary; exit 0.
+  the drives configured but never enabled, writes no summary; exit 0. What
+  cannot be caught (SIGKILL, the OOM killer, a hung cycle) is covered by the
+  drives' own command timeout (``drives.command_timeout``): they quick-stop.
 * trajectory completed (or ``--duration`` elapsed): zero torque, drives
   disabled; exit 0.
 * safety stop (drive fault, heartbeat loss, stale feedback, estimator
-  divergence, repeated deadline misses, an exception in the cycle): every
-  drive quick-stopped in the cycle of detection, the event recorded; one line
-  ``rtctrl: safety stop: ...`` on stderr; exit 3.
-* fatal error before the loop runs (drives do not answer, bad design ...):
-  one line ``rtctrl: error: ...`` (printed by :mod:`rtctrl.cli`); exit 1.
+  divergence, the drives' command older than ``loop.max_command_age``, an
+  exception in the cycle): every drive quick-stopped in the cycle of detection,
+  the event recorded; one line ``rtctrl: safety stop: ...`` on stderr; exit 3.
+  A stall shorter than ``loop.max_command_age`` is an event (``stall``), counted
+  in the summary, not a stop.
+* fatal error before the loop runs (drives do not answer, bad design, the
+  start-up gate found that the platform cannot hold the period ...): one line
+  ``rtctrl: error: ...`` (printed by :mod:`rtctrl.cli`); exit 1.
+* the run ended (completed or stopped) but lost data or its remote stop path on the
+  way (the recorder failed, e.g. a full disk; a sidecar died and was restarted; records
+  were dropped; the zenoh part failed): one line ``rtctrl: run ended with data_lost ...``
+  on stderr; exit 4. A safety stop keeps exit 3.
 
 With the command plane (``telemetry.commands: true``) the start is the same
 (drives enabled, trajectory running), but the loop ends only at ``stop`` or a
@@ -45,14 +56,19 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from rtctrl.loop.runner import StopRequest
+
 if TYPE_CHECKING:
     from rtctrl.aniso.robot_design import RobotDesigns
     from rtctrl.config import Config
-    from rtctrl.protocols import Controller
+    from rtctrl.protocols import Controller, RecordSink
     from rtctrl.telemetry.sidecar import Sidecar
 
 #: Exit code of a run the safety supervisor stopped.
 EXIT_SAFETY = 3
+#: Exit code of a run that ended, but lost data or its remote stop path on the way (the
+#: recorder failed, a sidecar died, records were dropped): never a silent success.
+EXIT_LOST = 4
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -66,19 +82,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write the run summary (statistics, tracking, final drive states, events) as JSON")
 
 
+#: The signals that end the daemon cleanly (quick stop, recording closed), whatever the phase.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+
+_STOP = StopRequest()
+
+
+def on_start() -> None:
+    """Called by the CLI first, before the configuration is read: from here on every signal of
+    :data:`STOP_SIGNALS` only sets the daemon's stop request (a closed terminal, Ctrl-C or
+    ``systemctl stop`` at any phase ends in the same clean stop, exit 0)."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, lambda s, _f: _STOP.set(f"signal {signal.Signals(s).name}"))
+
+
 def run(args: argparse.Namespace, cfg: Config) -> int:
-    """Run the daemon; returns the exit code (0 done or stopped by a signal, 3 safety stop)."""
+    """Run the daemon; returns the exit code (see the module docstring)."""
     from rtctrl.assembly import Assembly
     from rtctrl.config import with_value
     from rtctrl.loop.clock import MonotonicClock
-    from rtctrl.loop.runner import StopRequest
     from rtctrl.loop.sinks import EventLog
 
     if args.duration is not None:  # the plant prepares its disturbance for the run length
         cfg = with_value(cfg, "loop.duration", args.duration, "--duration")
-    stop = StopRequest()
-    previous = {sig: signal.signal(sig, lambda s, _f: stop.set(f"signal {signal.Signals(s).name}"))
-                for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop = _STOP
+    on_start()                     # (again: run() may be called without the CLI)
     sidecar = record_path = drives = None
     try:
         parts = Assembly(cfg)
@@ -90,22 +118,27 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         if stop.requested:  # a signal during the set-up (design, sidecar, bus): never enable the drives
             print(f"rtctrl run: {stop.reason} before the loop started: drives not enabled", flush=True)
             return 0
-        drives.activate()
-        print(f"rtctrl run: drives enabled ({cfg.drives.backend}), controller {controller.kind}, "
-              f"period {cfg.loop.period * 1e3:g} ms: loop starting", flush=True)
+        gate = cfg.loop.gate_seconds
+        print(f"rtctrl run: drives configured ({cfg.drives.backend}), controller {controller.kind}, period "
+              f"{cfg.loop.period * 1e3:g} ms" + (f": start-up gate {gate:g} s" if gate > 0 else ""), flush=True)
+
+        def enabled(certificate: dict[str, Any] | None) -> None:
+            verdict = f" ({certificate['verdict']})" if certificate is not None else ""
+            print(f"rtctrl run: drives enabled{verdict}: loop running", flush=True)
+
         log = EventLog()
-        sinks = [log] if sidecar is None else [log, sidecar.sink]
+        sinks: list[RecordSink] = [log] if sidecar is None else [log, sidecar.sink]
         result = parts.run(clock=MonotonicClock(cfg.loop.spin), drives=drives, controller=controller,
-                           sinks=sinks, stop=stop, commands=sidecar if cfg.telemetry.commands else None)
+                           sinks=sinks, stop=stop, commands=sidecar if cfg.telemetry.commands else None,
+                           on_enabled=enabled)
     finally:
         if drives is not None:
             drives.shutdown()
         side = sidecar.stop() if sidecar is not None else None
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
     summary = result.summary()
     summary.update(controller=controller.kind, backend=cfg.drives.backend, stop_reason=stop.reason,
+                   max_command_age=cfg.loop.max_command_age,
                    final_after_shutdown=drives.state.name, sidecar=side,
                    record=str(record_path) if record_path is not None else None)
     print(_format(summary))
@@ -114,6 +147,13 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if result.reason == "safety":
         print(f"rtctrl: safety stop: {result.safety_text}", file=sys.stderr)
         return EXIT_SAFETY
+    if side is not None and not side.get("ok", True):
+        what = [name for name in ("data_lost", "telemetry_lost", "stop_path_lost") if side.get(name)]
+        failures = "; ".join(f"{part}: {why}" for part, why in side.get("failures", {}).items())
+        print(f"rtctrl: run ended with {', '.join(what) or 'losses'}" + (f" ({failures})" if failures else "")
+              + f"; records lost {side.get('records_lost', 0)}, sidecar restarts {side.get('restarts', 0)}",
+              file=sys.stderr)
+        return EXIT_LOST
     return 0
 
 
@@ -123,12 +163,17 @@ def _start_sidecar(args: argparse.Namespace, cfg: Config, controller: Controller
     record = args.record is not None or cfg.recording.enabled
     if not record and not cfg.telemetry.enabled:
         return None, None
+    from rtctrl.errors import ConfigError
     from rtctrl.recording import host_info, recording_path
     from rtctrl.telemetry.sidecar import Sidecar
 
     path = recording_path(cfg.recording, args.record) if record else None
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            key = "--record" if args.record is not None else "recording.folder"
+            raise ConfigError(key, f"cannot create the folder {path.parent}: {exc.strerror}") from None
     info = {"command": "run", "controller": controller.kind, "backend": cfg.drives.backend,
             "started": time.time(), "duration": args.duration}
     if design is not None:
@@ -170,12 +215,16 @@ def _format(s: dict[str, Any]) -> str:
         f"  deadline misses {st['misses']}, skipped {st['skipped']}; lateness p50 {_us(st['lateness_p50'])}, "
         f"p99 {_us(st['lateness_p99'])}, p99.9 {_us(st['lateness_p999'])}, max {_us(st['lateness_max'])}; "
         f"compute p99 {_us(st['compute_p99'])}",
+        f"  stalls {s['stalls']} (longest {s['stall_max'] * 1e3:.1f} ms), fallbacks {st['fallbacks']}, "
+        f"command age max {st['command_age_max'] * 1e3:.1f} ms (limit {s['max_command_age'] * 1e3:g} ms)",
         f"  tracking RMS {s['tracking_rms'] * 1e3:.3f} mm, max {s['tracking_max'] * 1e3:.3f} mm",
         "  drives at stop: " + fin["state"]
         + (f", statuswords {' '.join(f'0x{w:04x}' for w in fin['drive_status'])}, torque "
            f"{' '.join(f'{u:+.3f}' for u in fin['torque'])} Nm" if "drive_status" in fin else "")
         + f"; after shutdown: {s['final_after_shutdown']}",
     ]
+    if s.get("certificate"):
+        lines.append(f"  timing certificate: {s['certificate']['verdict']}")
     if s["realtime"]["warnings"]:
         lines.append("  real-time: " + "; ".join(s["realtime"]["warnings"]))
     if s["safety"]:

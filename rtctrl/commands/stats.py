@@ -22,8 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the statistics as one JSON document")
 
 
-def _us(x: float) -> str:
-    return f"{x * 1e6:10.1f}"
+def _us(x: float | None) -> str:
+    return f"{'n/a':>10}" if x is None else f"{x * 1e6:10.1f}"
 
 
 def format_stats(s: dict[str, Any]) -> str:

@@ -17,7 +17,7 @@ Not RT-safe (offline only).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -202,7 +202,7 @@ def plot_summary(path: Path, rows: Mapping[str, Mapping[str, float]]) -> None:
 
 
 def plot_tradeoff(path: Path, rows: Mapping[str, Mapping[str, float]],
-                  sweep: Sequence[Mapping[str, float]]) -> None:
+                  sweep: Sequence[Mapping[str, Any]]) -> None:
     """RMS error norm |e| (mm) against RMS torque and RMS torque increment (log-log).
 
     rows: {kind: metrics} of the comparison (one marker each); sweep: dicts with

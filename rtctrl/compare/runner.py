@@ -109,7 +109,8 @@ def with_mismatch(cfg: Config, mismatch: dict[str, float] | None = MISMATCH) -> 
     """``cfg`` with the ``plant`` keys of ``mismatch`` replaced (None: unchanged)."""
     if not mismatch:
         return cfg
-    return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, **mismatch))
+    changes: dict[str, Any] = dict(mismatch)  # plant keys of their own types (float, int)
+    return dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, **changes))
 
 
 def with_controller(cfg: Config, **changes: Any) -> Config:
@@ -150,7 +151,8 @@ class _TruthSink:
             self._last_t = plant.t
             return sample()
 
-        plant.encoder_angles = encoder_angles
+        # an instance-level wrapper of the bound method: the drives built on this plant call it
+        plant.encoder_angles = encoder_angles  # type: ignore[method-assign]
         return plant
 
     def push(self, rec: np.void) -> None:

@@ -75,7 +75,8 @@ def _num(v: float) -> str:
 
 def criterion(m: dict[str, float], base: dict[str, float]) -> float:
     """J = e/e_0 + u/u_0 + du/du_0 of metrics ``m`` against the baseline metrics ``base``."""
-    return m["e_norm_rms_all"] / base["e_norm_rms_all"] + m["u_rms_all"] / base["u_rms_all"] + m["du_rms_all"] / base["du_rms_all"]
+    return (m["e_norm_rms_all"] / base["e_norm_rms_all"] + m["u_rms_all"] / base["u_rms_all"]
+            + m["du_rms_all"] / base["du_rms_all"])
 
 
 def calibration_config(cfg: Config, seed_offset: int = 1000) -> Config:
@@ -91,10 +92,11 @@ def with_tuned(cfg: Config, q_yr: tuple[float, ...], q_u: tuple[float, ...]) -> 
     return with_controller(cfg, tuned=dataclasses.replace(cfg.controller.tuned, q_yr=tuple(q_yr), q_u=tuple(q_u)))
 
 
-def _weights(cfg: Config, z: dict[str, float]) -> tuple[tuple[float, float], tuple[float, ...]]:
+def _weights(cfg: Config, z: dict[str, float]) \
+        -> tuple[tuple[float, float], tuple[float, float, float, float]]:
     q_yr = (float(cfg.controller.q_yr[0]), 10.0 ** z["q_yr_y"])
-    q_u = (10.0 ** z["q_u"],) * 4
-    return q_yr, q_u
+    w = 10.0 ** z["q_u"]
+    return q_yr, (w, w, w, w)
 
 
 def tune(cfg: Config, design: RobotDesigns | None = None, *, seed_offset: int = 1000,
@@ -144,5 +146,5 @@ def tune(cfg: Config, design: RobotDesigns | None = None, *, seed_offset: int = 
                         break
     q_yr, q_u = _weights(cfg, z)
     best = cache[(round(z["q_u"], 6), round(z["q_yr_y"], 6))][1]
-    return TuningResult(q_yr=q_yr, q_u=tuple(q_u), criterion=J, baseline=base, best_metrics=best,
+    return TuningResult(q_yr=q_yr, q_u=q_u, criterion=J, baseline=base, best_metrics=best,
                         evaluations=evaluations, seed=cal.disturbance.seed)

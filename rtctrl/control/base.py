@@ -7,8 +7,10 @@ write).
 """
 from __future__ import annotations
 
+import math
+import time
 from abc import ABC, abstractmethod
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -17,10 +19,15 @@ class Controller(ABC):
     """Online control law (ABC).
 
     Subclasses set :attr:`kind` (the ``controller.kind`` name that builds
-    them) and implement :meth:`reset` and :meth:`update`.
+    them) and implement :meth:`reset` and :meth:`update`. The loop sets :attr:`now`
+    (its clock) once and :attr:`deadline` every cycle: the time (s, on that clock) by
+    which the command must be ready. Laws with an online solve honour it (anytime
+    control); the others need not look.
     """
 
     kind: str = ""
+    deadline: float = math.inf
+    now: Callable[[], float] = staticmethod(time.monotonic)
 
     @abstractmethod
     def reset(self, theta0: np.ndarray, t0: float) -> None:
@@ -28,6 +35,11 @@ class Controller(ABC):
 
         Not RT-safe (may allocate, may evaluate the model once).
         """
+
+    def elapse(self, periods: int) -> None:
+        """``periods`` periods passed without an update (the loop skipped deadlines) while the
+        drives held the last command: carry the estimate through them. RT-safe. Default: no
+        state to carry."""
 
     @abstractmethod
     def update(self, k: int, fb: Any, rec: Any) -> np.ndarray:

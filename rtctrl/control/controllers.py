@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from rtctrl.budget import TimeBudget
 from rtctrl.control.base import Controller
 from rtctrl.control.estimator import Estimator
 from rtctrl.control.ha_laws import AttenuationController, ReferenceLaw
@@ -95,6 +96,14 @@ class EstimatingController(Controller):
             rec["sqrt_j"] = self.sqrt_j
         return self.u
 
+    def elapse(self, periods: int) -> None:
+        """Predict the estimate through ``periods`` skipped periods with the held command u_k
+        (x̂_{k+1+s|k}: the plant ran u_k over them) and the last model A_k, B_k. RT-safe."""
+        est = self.estimator
+        est.nu[:] = 0.0                       # no measurement in the skipped periods
+        for _ in range(periods):
+            est.predict(self.A, self.B, self.u, self.u_r)
+
     def _reset_law(self) -> None:
         """Clear the law's own state (default: none)."""
 
@@ -117,26 +126,88 @@ class ReferenceLawController(EstimatingController):
         self.u_r[:] = self.u
 
 
+class AnytimeSolve:
+    """The anytime part of the MPC kinds: run the solve only when it fits before the deadline.
+
+    ``fallback`` is the design's static law u = K_x x̂ + K_r r, whose closed loop the offline
+    design certifies; it costs a few µs. The solve's duration is measured online
+    (:class:`~rtctrl.budget.TimeBudget`). With a simulated clock no time passes inside a
+    cycle, so the solve always runs (offline runs are deterministic).
+    """
+
+    def __init__(self, fallback: ReferenceLaw | None) -> None:
+        self.fallback = fallback
+        self.budget = TimeBudget()
+
+    def fits(self, now: float, deadline: float) -> bool:
+        """Whether a solve started at ``now`` ends by ``deadline`` (no fallback: always). RT-safe."""
+        if self.fallback is None or now + self.budget.value <= deadline:
+            return True
+        self.budget.shrink()
+        return False
+
+    def took(self, seconds: float) -> None:
+        """Account one solve's duration. RT-safe."""
+        self.budget.observe(seconds)
+
+
 class MpcController(EstimatingController):
     """Conventional / tuned MPC (eqs. 23-29) or modified MPC with reference H_a control (31-41).
 
     The unconstrained optimum comes from ``problem`` (QR or Cholesky), the first move is then
-    limited by ``limiter``; sqrt(J) of the applied plan is recorded.
+    limited by ``limiter``; sqrt(J) of the applied plan is recorded. With a ``fallback`` law
+    the cycle applies it instead (``solver_status`` FALLBACK) when the solve would not finish
+    before :attr:`deadline` or fails (see :class:`AnytimeSolve`).
     """
 
     def __init__(self, kind: str, robot: Any, reference: Any, Ts: float, estimator: Estimator,
-                 u_max: float, problem: MpcProblem, limiter: TorqueLimiter) -> None:
+                 u_max: float, problem: MpcProblem, limiter: TorqueLimiter,
+                 fallback: ReferenceLaw | None = None) -> None:
         super().__init__(kind, robot, reference, Ts, estimator, u_max, window=problem.N + 1)
         self.problem = problem
         self.limiter = limiter
+        self.anytime = AnytimeSolve(fallback)
+
+    def _reset_law(self) -> None:
+        self.anytime.budget.reset()
 
     def _law(self, x: np.ndarray, y: np.ndarray) -> None:
-        pb = self.problem
-        pb.build(self.A, self.B)
-        U, sj = pb.solve(x, self.R)
-        self.u[:] = U[:4]
-        self.status, self.sqrt_j = self.limiter.limit_first_move(pb, self.u, None, sj)
+        if _solve_into(self, x, self.u, None):
+            self.u_r[:] = self.u
+            return
+        self.fallback_law(x, self.u)
         self.u_r[:] = self.u
+
+    def fallback_law(self, x: np.ndarray, out: np.ndarray) -> None:
+        """The certified static law into ``out``, saturated; status FALLBACK. RT-safe."""
+        law = self.anytime.fallback
+        assert law is not None
+        law(x, self.R[0], out)
+        saturate(out, self.u_max)
+        self.status, self.sqrt_j = int(SolverStatus.FALLBACK), 0.0
+
+
+def _solve_into(ctl: Any, x: np.ndarray, u: np.ndarray, offset: np.ndarray | None) -> bool:
+    """The MPC's limited first move into ``u`` (status, sqrt_j set) when the solve fits before
+    the controller's deadline and succeeds; False otherwise (nothing applied). RT-safe."""
+    anytime = ctl.anytime
+    t0 = ctl.now()
+    if not anytime.fits(t0, ctl.deadline):
+        return False
+    pb = ctl.problem
+    try:
+        pb.build(ctl.A, ctl.B)
+        U, sj = pb.solve(x, ctl.R)
+    except np.linalg.LinAlgError:
+        if anytime.fallback is None:
+            raise
+        return False
+    if anytime.fallback is not None and not (np.isfinite(sj) and np.isfinite(U[:4]).all()):
+        return False
+    u[:] = U[:4]
+    ctl.status, ctl.sqrt_j = ctl.limiter.limit_first_move(pb, u, offset, sj)
+    anytime.took(ctl.now() - t0)
+    return True
 
 
 class MpcAttenuationController(EstimatingController):
@@ -150,10 +221,11 @@ class MpcAttenuationController(EstimatingController):
 
     def __init__(self, kind: str, robot: Any, reference: Any, Ts: float, estimator: Estimator,
                  u_max: float, problem: MpcProblem, limiter: TorqueLimiter,
-                 attenuation: AttenuationController) -> None:
+                 attenuation: AttenuationController, fallback: ReferenceLaw | None = None) -> None:
         super().__init__(kind, robot, reference, Ts, estimator, u_max, window=problem.N + 1)
         self.problem = problem
         self.limiter = limiter
+        self.anytime = AnytimeSolve(fallback)
         self.att = attenuation
         self._shared = estimator.form == "deviation"
         self.x_nom = estimator.x_nom if self._shared else np.zeros(estimator.n)
@@ -163,6 +235,7 @@ class MpcAttenuationController(EstimatingController):
         self._t = np.zeros(estimator.n)
 
     def _reset_law(self) -> None:
+        self.anytime.budget.reset()
         self.att.reset()
         if not self._shared:
             self.x_nom[:] = self._x0
@@ -170,11 +243,11 @@ class MpcAttenuationController(EstimatingController):
     def _law(self, x: np.ndarray, y: np.ndarray) -> None:
         np.subtract(y, self.x_nom[:2], out=self._dy)          # δy = y − C x*
         self.att.output(self._dy, self.u_a)
-        pb = self.problem
-        pb.build(self.A, self.B)
-        U, sj = pb.solve(x, self.R)
-        self.u_r[:] = U[:4]
-        self.status, self.sqrt_j = self.limiter.limit_first_move(pb, self.u_r, self.u_a, sj)
+        if not _solve_into(self, x, self.u_r, self.u_a):   # the certified static law for u_r
+            law = self.anytime.fallback
+            assert law is not None
+            law(x, self.R[0], self.u_r)
+            self.status, self.sqrt_j = int(SolverStatus.FALLBACK), 0.0
         np.add(self.u_r, self.u_a, out=self.u)
         saturate(self.u, self.u_max)                          # no-op unless u_a alone exceeds
         self.att.advance(self._dy)

@@ -40,8 +40,8 @@ class Gains:
     (A_c, B_c, C_c, D_c) of eq. (8) or None.
     """
 
-    K_x: np.ndarray | None
-    K_r: np.ndarray | None
+    K_x: np.ndarray
+    K_r: np.ndarray
     H: np.ndarray
     G: np.ndarray
     attenuation: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -96,7 +96,7 @@ def classical_gains(gp: GeneralizedPlant, with_attenuation: bool = False) -> Gai
     K_r = np.linalg.pinv(C @ np.linalg.solve(np.eye(4) - A - B @ K, B))
     kf = kalman(gp)
     att = (A + B @ K - kf.H @ C, kf.H, K, np.zeros((4, 2))) if with_attenuation else None
-    return Gains(K_x=K, K_r=K_r, H=kf.H, G=kf.G, attenuation=att)
+    return Gains(K_x=K, K_r=K_r, H=kf.H, G=filtered_state_gain(kf.H, kf.G, A), attenuation=att)
 
 
 def gains_from_design(settings: ControllerConfig, design: RobotDesigns) -> Gains:
@@ -172,7 +172,8 @@ def _mpc(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
     else:
         q_yr, q_u = (cc.tuned.q_yr, cc.tuned.q_u) if cc.kind == "mpc_tuned" else (cc.q_yr, cc.q_u)
         pb = MpcProblem(C_POS, 4, cc.horizon, q_yr, q_u, solver=cc.solver)
-    return MpcController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max, pb, limiter)
+    return MpcController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max, pb, limiter,
+                         fallback=_fallback(cc, gains))
 
 
 def _attenuation(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
@@ -182,7 +183,12 @@ def _attenuation(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Re
     limiter = TorqueLimiter(u_max, cc.torque_limit, cc.box_max_iter)
     pb = MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, solver=cc.solver)
     return MpcAttenuationController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max, pb, limiter,
-                                    AttenuationController(*gains.attenuation))
+                                    AttenuationController(*gains.attenuation), fallback=_fallback(cc, gains))
+
+
+def _fallback(cc: ControllerConfig, gains: Gains) -> ReferenceLaw | None:
+    """The anytime fallback of the MPC kinds: the design's static law (``controller.anytime``)."""
+    return ReferenceLaw(gains.K_x, gains.K_r) if cc.anytime else None
 
 
 #: family of :data:`KINDS` -> builder

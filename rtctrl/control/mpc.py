@@ -34,8 +34,8 @@ Three exact solves of min J (``controller.solver``; the same U to ~1e-14, tests 
   blocks are gathered straight into S = [Q_YR G; Q_ΔU (I − M)] (no 𝒜 assembly, the Q_U rows
   only add Q_U² to the diagonal), one GEMM SᵀS, Cholesky (dpotrf/dpotrs); J = bᵀb − (𝒜ᵀb)ᵀU.
   With N = 20 at 2 ms: build + solve ≈ 90 µs against ≈ 160 µs for the QR.
-* ``reduced`` (exact for mechanical models; as fast as cholesky at N = 20, ~5x at N = 40): the over-actuated robot's B has rank 2,
-  B = [B_p; B_v] = B̄ B_v with B̄ = [T; I], T = B_p B_v⁺ (checked every cycle; ZOH of
+* ``reduced`` (exact for mechanical models; as fast as cholesky at N = 20, ~5x at N = 40): the
+  over-actuated robot's B has rank 2, B = [B_p; B_v] = B̄ B_v with B̄ = [T; I], T = B_p B_v⁺ (checked every cycle; ZOH of
   [0; M⁻¹Gᵀ] has this form). Every prediction then depends on U only through the
   generalised forces f_j = B_v u_j (2 per step), and for fixed f_j the torques are
   separable per step: min ||Q_ΔU(u − c_j)||² + ||Q_U u||² s.t. B_v u = f_j, with
@@ -240,8 +240,9 @@ class ForceSpaceSolver:
         np.matmul(Bv.T * self._lam_inv[:, None], self._Om, out=self._Pd)
         return True
 
-    def solve(self, e1: np.ndarray, e2: np.ndarray | None, U: np.ndarray) -> float:
-        """Optimal U (Nm,) into ``U`` from e_1 = R_{k+1} − F x̂ and e_2 = K_R R_k + L x̂; returns sqrt(J*)."""
+    def solve(self, e1: np.ndarray, e2: np.ndarray, U: np.ndarray) -> float:
+        """Optimal U (Nm,) into ``U`` from e_1 = R_{k+1} − F x̂ and e_2 = K_R R_k + L x̂ (read only by the
+        modified problem); returns sqrt(J*)."""
         N, m = self.N, self.m
         np.multiply(e1, self._qy, out=self._b1)
         if self.modified:
@@ -300,7 +301,7 @@ class MpcProblem:
         self.nu = nu
         self._qy = np.tile(np.asarray(q_yr, dtype=float), N)        # (Np,) diag of Q_YR
         self._qu2 = np.tile(np.asarray(q_u, dtype=float) ** 2, N)   # (Nm,)
-        self._qd = np.tile(np.asarray(q_du, dtype=float), N) if modified else None
+        self._qd = np.tile(np.asarray(q_du, dtype=float), N) if modified else np.zeros(nu)   # (Nm,) diag of Q_ΔU
         self.K_r = None if K_r is None else np.array(K_r, dtype=float).reshape(m, p)
         rows = N * p + (nu if modified else 0)
         self._S = np.empty((rows, nu))                        # [Q_YR G; Q_ΔU (I − M)]
@@ -330,7 +331,7 @@ class MpcProblem:
             self._AugQ[self._diag, self._diag] = np.sqrt(self._qu2)
         self._B = np.empty((n, m))
         self._e1 = np.empty(N * p)                             # R_{k+1} − F x̂
-        self._e2 = np.empty(nu) if modified else None          # K_R R_k + L x̂
+        self._e2 = np.empty(nu)                                # K_R R_k + L x̂ (modified problem only)
         self._E = np.zeros((nu, m))
         self._E[np.arange(m), np.arange(m)] = 1.0
         self._factored = False
@@ -365,16 +366,19 @@ class MpcProblem:
         Returns (U (Nm,) — a view reused next call, sqrt(J*)). RT-safe.
         """
         N = self.N
-        pf = self._red.pred if self._red_ok else self.pred    # F, L do not depend on B
+        red = self._red if self._red_ok else None
+        pf = red.pred if red is not None else self.pred       # F, L do not depend on B
         np.matmul(pf.F, x, out=self._e1)
         np.subtract(R[1:N + 1].reshape(-1), self._e1, out=self._e1)
         if self.modified:
-            e2 = self._e2
-            np.matmul(R[:N], self.K_r.T, out=e2.reshape(N, self.m))
+            e2, K_r = self._e2, self.K_r
+            if K_r is None:  # cannot happen: __init__ refuses a modified problem without K_r
+                raise ControlError("modified MPC needs the reference law gain K_r")
+            np.matmul(R[:N], K_r.T, out=e2.reshape(N, self.m))
             np.matmul(pf.L, x, out=self._tmp)
             e2 += self._tmp
-        if self._red_ok:
-            self.sqrt_j = self._red.solve(self._e1, self._e2, self.U)
+        if red is not None:
+            self.sqrt_j = red.solve(self._e1, self._e2, self.U)
             return self.U, self.sqrt_j
         self._full_rhs()
         if self.solver == "qr":

@@ -99,6 +99,10 @@ class ControllerConfig:
         doc="when the unconstrained first move exceeds robot.u_max: box = box-constrained solve "
             "of the MPC problem (primal-dual active set, falling back to saturation), saturate = scale "
             "the command down uniformly (keeps its direction)")
+    anytime: bool = setting(
+        True, doc="MPC kinds: when the solve would not finish before the write deadline (its time measured "
+                  "online) or fails, apply the design's certified static law u = K_x x + K_r r instead "
+                  "(solver_status fallback); false = always solve, a late cycle then misses its deadline")
     box_max_iter: int = setting(
         8, unit="iterations", ge=1, le=100,
         doc="iteration budget of the box-constrained solve per cycle")

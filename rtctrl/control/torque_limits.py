@@ -81,4 +81,4 @@ class TorqueLimiter:
             u[:] = tot - offset
         S = problem.first_move_hessian()
         d = u - u_star
-        return int(SolverStatus.FALLBACK), float(np.sqrt(sqrt_j ** 2 + float(d @ S @ d)))
+        return int(SolverStatus.SATURATED), float(np.sqrt(sqrt_j ** 2 + float(d @ S @ d)))

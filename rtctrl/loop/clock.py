@@ -41,6 +41,8 @@ class MonotonicClock:
     back to ``time.sleep`` of the remaining time where libc is not reachable.
     """
 
+    simulated = False
+
     def __init__(self, spin: float = 0.0002) -> None:
         self.spin = float(spin)
         self._nanosleep = _libc_clock_nanosleep()
@@ -81,6 +83,8 @@ class SimulatedClock:
     ``advance(dt)`` lets a test stand-in model computation time (an
     artificially slow controller calls it inside ``update``).
     """
+
+    simulated = True
 
     def __init__(self, t0: float = 0.0) -> None:
         self.t = float(t0)

@@ -14,13 +14,23 @@ floats. It ends in one of three ways (``RunResult.reason``):
 
 ``completed``  the trajectory (or ``duration``) ran out -> ``drives.deactivate()``
                (zero torque, disabled);
-``stopped``    a stop was requested (signal, ``stop`` command) -> ``drives.quick_stop()``;
-``safety``     the supervisor tripped (fault, stale feedback, divergence,
-               misses, an exception in read/update/write) -> ``drives.quick_stop()``
-               in that same cycle, ``safety`` set in the record, one event.
+``stopped``    a stop was requested (signal, ``stop`` command) -> ``drives.quick_stop()``
+               (a stop before the drives were enabled: they never are, 0 cycles);
+``safety``     the supervisor tripped (fault, stale feedback, divergence, the drives'
+               command older than ``loop.max_command_age``, a lost sidecar with the
+               command plane on, an exception in read/update/write) ->
+               ``drives.quick_stop()`` in that same cycle, ``safety`` set in the record,
+               one event.
+
+Time-true overrun (``loop.overrun: skip``, the default): after a cycle that ends past
+the next deadline the passed deadlines are skipped and counted, the drives and the
+controller are told (``elapse``: the sim plant and the estimate are carried through
+them with the held command), and the trajectory clock jumps with the deadlines. A gap
+between two wake-ups longer than two periods is an event ``stall``; only the command
+age stops the robot.
 
 The controller runs on a trajectory clock ``k_traj`` (``controller.update(k_traj, ...)``),
-which advances with the cycles while the trajectory runs and the drives are
+which advances with the deadlines while the trajectory runs and the drives are
 ACTIVE. The reference is constant before its start and after its end, so a
 clock that stands still holds the robot there.
 
@@ -60,22 +70,26 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import time
 import traceback
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from drivers.base import DriveState
+from rtctrl.budget import TimeBudget
 from rtctrl.command_rules import START_TOLERANCE, refusal
-from rtctrl.errors import DriveStateError
+from rtctrl.errors import DriveStateError, TimingError
 from rtctrl.loop.scheduler import Deadlines, RealtimeSession
 from rtctrl.loop.settings import LoopConfig
 from rtctrl.loop.sinks import ArraySink
 from rtctrl.loop.stats import DeadlineStats
 from rtctrl.loop.supervisor import Supervisor
 from rtctrl.protocols import Clock, CommandSource, Controller, DriveSet, RecordSink
-from rtctrl.record import SAFETY, SafetyCode, new_records
+from rtctrl.record import SAFETY, SafetyCode, SolverStatus, new_records
 
 #: Exact-percentile buffer of the live statistics (cycles); beyond it the
 #: live percentiles come from the histogram (24 bytes per cycle).
@@ -112,7 +126,10 @@ class RunResult:
     name), ``drive_status`` (4 statuswords), ``torque`` (4 measured torques,
     Nm), ``fault`` (4 bools), ``stale`` (cycles since each drive's last fresh
     sample: a silent drive's values are its last report), ``angle`` (rad),
-    read for a few periods after the stop action.
+    read for a few periods after the stop action. ``stalls`` counts the gaps between
+    two cycles longer than two periods (each also an event ``stall``), ``stall_max`` the
+    longest (s); ``certificate`` is the start-up gate's timing certificate (None without
+    a gate: simulated clock or ``loop.gate_seconds = 0``).
     """
 
     reason: str
@@ -128,6 +145,9 @@ class RunResult:
     final: dict[str, Any]
     dropped: int
     divergence_warnings: int
+    stalls: int = 0
+    stall_max: float = 0.0
+    certificate: dict[str, Any] | None = None
     records: np.ndarray | None = None
     events: list[tuple[float, str, str, dict | None]] = field(default_factory=list)
 
@@ -142,7 +162,8 @@ class RunResult:
 
 def run(settings: LoopConfig, n_cycles: int, *, clock: Clock, drives: DriveSet, controller: Controller,
         sinks: Sequence[RecordSink] = (), progress: Callable[[int, int], None] | None = None,
-        stop: StopRequest | None = None, commands: CommandPlane | None = None) -> RunResult:
+        stop: StopRequest | None = None, commands: CommandPlane | None = None,
+        on_enabled: Callable[[dict[str, Any] | None], None] | None = None) -> RunResult:
     """Run the loop for ``n_cycles`` cycles (the trajectory / duration), until a stop, or a
     safety trip (with ``commands``: until a stop; see the module docstring).
 
@@ -152,16 +173,22 @@ def run(settings: LoopConfig, n_cycles: int, *, clock: Clock, drives: DriveSet, 
     ``sinks`` receive every record and every event; ``progress(k, n)`` is called about
     once per second of loop time (outside the timed part of a cycle); ``stop`` is polled
     each cycle; ``commands`` (optional) is the command plane: its mailbox is polled once
-    per cycle.
+    per cycle; ``on_enabled(certificate)`` is called once the drives are enabled, just
+    before the first cycle (the daemon's readiness).
 
-    Errors while configuring / activating the drives or warming the controller up
-    (before the first cycle) propagate, the drives quick-stopped (the daemon reports
-    them as fatal); from the first cycle on, nothing escapes.
+    Before the drives are enabled, on a real clock, the start-up gate runs
+    ``loop.gate_seconds`` of feedback-only cycles and measures the platform (the run's
+    timing certificate, also an event ``certificate``); when the platform cannot hold the
+    period it raises :class:`~rtctrl.errors.TimingError` naming what to change, unless
+    ``loop.allow_degraded``. Errors while configuring / gating / activating the drives or
+    warming the controller up (before the first cycle) propagate, the drives
+    quick-stopped (the daemon reports them as fatal); from the first cycle on, nothing
+    escapes.
     """
     stop = stop or StopRequest()
     plane = None if commands is None else _CommandPlane(commands, drives, stop, controller, clock)
     return CycleLoop(settings, n_cycles, clock=clock, drives=drives, controller=controller, sinks=sinks,
-                     progress=progress, stop=stop, plane=plane).run()
+                     progress=progress, stop=stop, plane=plane, on_enabled=on_enabled).run()
 
 
 @dataclass(frozen=True)
@@ -172,6 +199,8 @@ class CommandPlane:
 
     mailbox: CommandSource
     start_distance: Callable[[np.ndarray], float]
+    #: s the mailbox may stay lost (its process dead) before the robot is stopped
+    grace: float = 0.5
 
 
 class CycleLoop:
@@ -185,8 +214,10 @@ class CycleLoop:
 
     def __init__(self, settings: LoopConfig, n_cycles: int, *, clock: Clock, drives: DriveSet,
                  controller: Controller, sinks: Sequence[RecordSink], progress: Callable[[int, int], None] | None,
-                 stop: StopRequest, plane: _CommandPlane | None) -> None:
+                 stop: StopRequest, plane: _CommandPlane | None,
+                 on_enabled: Callable[[dict[str, Any] | None], None] | None = None) -> None:
         self.settings = settings
+        self.on_enabled = on_enabled
         self.period = settings.period
         self.n_cycles = max(1, int(n_cycles))
         self.clock, self.drives, self.controller = clock, drives, controller
@@ -204,17 +235,43 @@ class CycleLoop:
         self.tracked = 0
         self.sq_sum = 0.0
         self.err_max = 0.0
+        self.stalls = 0
+        self.stall_max = 0.0
+        self.certificate: dict[str, Any] | None = None
 
     def run(self) -> RunResult:
-        """Bring the drives up, warm the controller up, run the cycles, stop the drives. Not RT
-        (but :meth:`_cycles` is)."""
-        drives, clock, sinks = self.drives, self.clock, self.sinks
-        _bring_up(drives)
+        """Configure the drives, warm the controller up, pass the start-up gate, enable the
+        drives, run the cycles, stop the drives. Not RT (but :meth:`_cycles` is)."""
+        drives, clock, sinks, controller = self.drives, self.clock, self.sinks, self.controller
+        if drives.state == DriveState.UNCONFIGURED:
+            drives.configure()
         fb = drives.read()
+        controller.now = clock.now                 # the clock of controller.deadline
         self._warm_up(fb)
         with RealtimeSession(self.settings) as session:
             for sink in sinks:
                 sink.push_event(clock.now(), "realtime", "real-time measures applied", session.facts)
+            try:
+                if drives.state == DriveState.INACTIVE and self.settings.gate_seconds > 0 and not clock.simulated:
+                    self.certificate = self._gate(session.facts)
+                if self.stop.requested:                # a stop before the enable: never enable
+                    self.reason = "stopped"
+                    for sink in sinks:
+                        sink.push_event(clock.now(), "stop", f"{self.stop.reason} before the drives were enabled",
+                                        {"cycle": -1})
+                    return self._result(session.facts, _settle(drives, clock, self.period))
+                if drives.state == DriveState.INACTIVE:
+                    drives.activate()
+                if drives.state != DriveState.ACTIVE:
+                    raise DriveStateError(f"drives are {drives.state.name}, cannot start the loop")
+                if self.certificate is not None:        # the gate moved the estimate and time on
+                    fb = drives.read()
+                    controller.reset(np.array(fb.angle, dtype=float), clock.now())
+            except BaseException:
+                _safe(drives.quick_stop, drives)   # never leave enabled drives behind
+                raise
+            if self.on_enabled is not None:
+                self.on_enabled(self.certificate)
             self.deadlines.start(clock.now() + self.period)
             try:
                 self._cycles(fb)
@@ -225,6 +282,48 @@ class CycleLoop:
             final = _settle(drives, clock, self.period)
             self.sup.check_events(sinks)           # the stop's own drive events, recorded too
         return self._result(session.facts, final)
+
+    def _gate(self, realtime: dict[str, Any]) -> dict[str, Any]:
+        """The start-up gate: ``gate_seconds`` of feedback-only cycles at the period (drives
+        INACTIVE: read and controller update, no write) on absolute deadlines, skipping the
+        passed ones. Warms every path and measures the platform; returns the timing
+        certificate, or raises :class:`TimingError` when the platform cannot hold the period
+        (unless ``loop.allow_degraded``). Not RT (it allocates its arrays first)."""
+        period, clock, drives, controller = self.period, self.clock, self.drives, self.controller
+        settings = self.settings
+        n = max(1, int(round(settings.gate_seconds / period)))
+        lateness, work = np.zeros(n), np.zeros(n)
+        scratch = new_records(1)[0]
+        t0 = clock.now() + period
+        done = skipped = 0
+        for i in range(n):
+            if self.stop.requested:               # a signal during the gate: no certificate, no enable
+                break
+            t_deadline = t0 + i * period
+            if clock.now() > t_deadline + period:
+                skipped += 1                      # behind: this deadline has passed
+                continue
+            t_wake = clock.wait_until(t_deadline)
+            t_read = clock.now()
+            fb = drives.read()
+            controller.update(0, fb, scratch)
+            t_done = clock.now()
+            lateness[done] = t_wake - t_deadline
+            work[done] = t_done - t_read          # read + compute (a sim read steps the plant: as a write would)
+            done += 1
+        for sink in self.sinks:
+            sink.push_event(clock.now(), "gate", "start-up gate done", {"cycles": done})
+        if self.stop.requested:
+            return {"cycles": done, "holds": False, "verdict": "stopped during the gate"}
+        cert = timing_certificate(period, settings.max_command_age, lateness[:done], work[:done], skipped,
+                                  realtime)
+        for sink in self.sinks:
+            sink.push_event(clock.now(), "certificate", cert["verdict"], cert)
+        if not cert["holds"] and not settings.allow_degraded:
+            raise TimingError(f"the platform cannot hold loop.period = {period * 1e3:g} ms: {cert['verdict']}; "
+                              "raise loop.period, set loop.realtime.sched_fifo=true, pin the loop to an isolated "
+                              "CPU (loop.realtime.cpu), or set loop.allow_degraded=true")
+        return cert
 
     def _warm_up(self, fb: Any) -> None:
         """The first calls of a law are slow (lazy numpy / BLAS paths, caches); the estimate is
@@ -256,6 +355,15 @@ class CycleLoop:
                                                       "drive_state", "safety"))
         f_theta, f_status, f_u = buf["theta"][0], buf["drive_status"][0], buf["u"][0]
         f_y, f_r = buf["y"][0], buf["r"][0]
+        f_seq, f_age, f_solver = buf["seq"], buf["command_age"], buf["solver_status"]
+        fallback = int(SolverStatus.FALLBACK)
+        ACTIVE = DriveState.ACTIVE
+        stall_gap = 2.0 * period                    # a gap between two wakes longer than this is a stall
+        stalls = 0
+        stall_max = 0.0
+        write = TimeBudget()                        # the write's duration: reserved before the deadline
+        t_cmd = now_ = clock.now()                  # when the drives got their newest command
+        t_prev = now_ - period                      # the previous cycle's wake-up
         k_traj = 0                                  # trajectory clock (cycles)
         running = True                              # the trajectory clock advances
         progress_every = max(1, int(round(1.0 / period)))
@@ -283,26 +391,50 @@ class CycleLoop:
                     break
                 t_deadline = dl.at(k)
                 t_wake = clock.wait_until(t_deadline)
+                gap = t_wake - t_prev
+                t_prev = t_wake
+                if gap > stall_gap:                    # the loop was away: an event, not (yet) a stop
+                    stalls += 1
+                    if gap > stall_max:
+                        stall_max = gap
+                    for sink in sinks:
+                        sink.push_event(t_wake, "stall", f"loop stalled {gap * 1e3:.1f} ms",
+                                        {"cycle": k, "gap_s": gap, "command_age_s": t_wake - t_cmd})
                 code = SafetyCode.OK
                 text = ""
                 t_read = t_upd = t_done = now()
+                age = 0.0
                 u = None
                 wrote = False
                 try:
+                    commanding = drives.state == ACTIVE and not sup.tripped
                     fb = drives.read()
                     t_upd = now()
-                    code, text = sup.check_events(sinks)
+                    if commanding:                     # a stall first: the drives' own reaction to it
+                        age = t_upd - t_cmd            # (their timeout EMCY) is its consequence
+                        code, text = sup.check_command_age(age)
+                    event_code, event_text = sup.check_events(sinks)
+                    if code == SafetyCode.OK:
+                        code, text = event_code, event_text
                     if code == SafetyCode.OK:
                         code, text = sup.check_feedback(fb)
-                    if code == SafetyCode.OK and (plane is None or (drives.state == DriveState.ACTIVE
-                                                                    and not sup.tripped)):
+                    if code == SafetyCode.OK and plane is not None:
+                        code, text = plane.check_mailbox()
+                    if code == SafetyCode.OK and (plane is None or (drives.state == ACTIVE and not sup.tripped)):
+                        controller.deadline = t_deadline + period - write.value
                         u = controller.update(k_traj, fb, rec)
                         t_write = now()
                         code, text = sup.check_update(rec, u)
+                        age = t_write - t_cmd
+                        if code == SafetyCode.OK:
+                            code, text = sup.check_command_age(age)
                         if code == SafetyCode.OK:
                             drives.write(u)
                             wrote = True
                         t_done = now()
+                        if wrote:                      # the command's age counts from the write's start:
+                            t_cmd = t_write            # a stall inside the write is in it (conservative)
+                            write.observe(t_done - t_write)
                         if sup.divergence_warnings == 1 and not warned:   # loop.on_divergence: warn
                             warned = True
                             for sink in sinks:
@@ -310,6 +442,8 @@ class CycleLoop:
                                                 {"cycle": k, "limit_m": sup.divergence_limit})
                     else:
                         t_write = t_done = now()
+                        if drives.state != ACTIVE:
+                            t_cmd = t_done                 # disabled drives hold no command to age
                 except Exception as exc:  # noqa: BLE001 - nothing escapes the loop
                     code = SafetyCode.EXCEPTION
                     text = f"{type(exc).__name__} in cycle {k}: {exc}"
@@ -321,12 +455,11 @@ class CycleLoop:
 
                 missed = t_done > t_deadline + period
                 d_compute = t_write - t_upd if u is not None else 0.0
-                stats.add(t_wake - t_deadline, d_compute, t_done - t_read, missed, skipped)
-                if not sup.tripped:
-                    code, text = sup.check_misses(stats.consecutive_misses)
-                    if code != SafetyCode.OK:
-                        sup.trip(k, code, text)        # the cycle's own write already went out
+                fell_back = u is not None and f_solver[0] == fallback
+                stats.add(t_wake - t_deadline, d_compute, t_done - t_read, missed, skipped, fell_back, age)
                 f_cycle[0] = k
+                f_seq[0] = executed
+                f_age[0] = age
                 f_deadline[0] = t_deadline
                 f_wake[0] = t_wake
                 f_late[0] = t_wake - t_deadline
@@ -358,11 +491,14 @@ class CycleLoop:
                         sink.push_event(now(), "safety", sup.describe(),
                                         {"code": int(sup.code), "name": SAFETY[int(sup.code)], "cycle": sup.cycle,
                                          "quick_stop_error": sup.quick_stop_error})
-                    if plane is None:
-                        reason = "safety"
+                    if plane is None or sup.code == SafetyCode.SIDECAR_LOST:
+                        reason = "safety"          # (no fault_reset can come without the sidecar)
                         break
                     running = False                # the command plane waits for fault_reset
                 skipped = dl.advance(t_done)
+                if skipped and wrote:
+                    drives.elapse(skipped)             # time passed for the plant and the estimate too
+                    controller.elapse(skipped)
                 if running and wrote:
                     k_traj += dl.k - k
                 if progress is not None and executed % progress_every == 0:
@@ -370,6 +506,7 @@ class CycleLoop:
         finally:
             self.reason, self.executed, self.tracked = reason, executed, tracked
             self.sq_sum, self.err_max = sq_sum, err_max
+            self.stalls, self.stall_max = stalls, stall_max
 
     def _stop_drives(self) -> None:
         """The stop action of how the cycles ended (see the module docstring)."""
@@ -402,18 +539,74 @@ class CycleLoop:
             final=final,
             dropped=sum(int(getattr(s, "dropped", 0)) for s in sinks),
             divergence_warnings=sup.divergence_warnings,
+            stalls=self.stalls,
+            stall_max=self.stall_max,
+            certificate=self.certificate,
             records=array.records if array is not None else None,
             events=list(getattr(log, "events", ())) if log is not None else [],
         )
 
 
-def _bring_up(drives: DriveSet) -> None:
-    if drives.state == DriveState.UNCONFIGURED:
-        drives.configure()
-    if drives.state == DriveState.INACTIVE:
-        drives.activate()
-    if drives.state != DriveState.ACTIVE:
-        raise DriveStateError(f"drives are {drives.state.name}, cannot start the loop")
+def timing_certificate(period: float, max_command_age: float, lateness: np.ndarray, work: np.ndarray,
+                       skipped: int, realtime: dict[str, Any]) -> dict[str, Any]:
+    """The timing certificate of a start-up gate: what the platform did at ``period`` s.
+
+    ``lateness`` (s) of each gate cycle's wake-up, ``work`` (s) its read + compute (the
+    write cannot be measured with the drives inactive; the sim backend's read steps the
+    plant as its write would), ``skipped`` deadlines that had passed, ``realtime`` the
+    measures in force.
+    The platform *holds* the period when the median cycle's work fits a period (otherwise
+    every cycle overruns: no fallback can help) and the worst wake-ups (p99.9 lateness) plus
+    the p99 work stay within ``max_command_age`` (so the stalls seen are events, not stops;
+    slow cycles in between are what the anytime fallback and the skip policy absorb). Not RT.
+    """
+    def q(x: np.ndarray, p: float) -> float:
+        return float(np.percentile(x, p)) if x.size else 0.0
+
+    cert: dict[str, Any] = {
+        "period": period, "cycles": int(lateness.size), "skipped": int(skipped),
+        "lateness_p50": q(lateness, 50), "lateness_p99": q(lateness, 99), "lateness_p999": q(lateness, 99.9),
+        "lateness_max": float(lateness.max()) if lateness.size else 0.0,
+        "work_p50": q(work, 50), "work_p99": q(work, 99), "work_max": float(work.max()) if work.size else 0.0,
+        "max_command_age": max_command_age, "platform": platform_facts(realtime),
+    }
+    fits = cert["work_p50"] <= period
+    bounded = cert["lateness_p999"] + cert["work_p99"] <= max_command_age
+    cert["holds"] = bool(fits and bounded and lateness.size > 0)
+    if not fits:
+        cert["verdict"] = f"median work {cert['work_p50'] * 1e3:.3g} ms > period {period * 1e3:g} ms"
+    elif not bounded:
+        cert["verdict"] = (f"lateness p99.9 {cert['lateness_p999'] * 1e3:.1f} ms + work p99 "
+                           f"{cert['work_p99'] * 1e3:.2f} ms > loop.max_command_age {max_command_age * 1e3:g} ms")
+    elif not lateness.size:
+        cert["verdict"] = "no gate cycle ran (every deadline passed)"
+    else:
+        cert["verdict"] = (f"holds {period * 1e3:g} ms: work p99 {cert['work_p99'] * 1e6:.0f} us, lateness p99.9 "
+                           f"{cert['lateness_p999'] * 1e6:.0f} us")
+    return cert
+
+
+def platform_facts(realtime: dict[str, Any]) -> dict[str, Any]:
+    """Scheduling policy, memory lock, CPU isolation and frequency governor, where readable. Not RT."""
+    facts: dict[str, Any] = {"realtime": realtime}
+    try:
+        facts["policy"] = {os.SCHED_FIFO: "SCHED_FIFO", os.SCHED_RR: "SCHED_RR"}.get(os.sched_getscheduler(0),
+                                                                                      "SCHED_OTHER")
+        facts["cpus"] = sorted(os.sched_getaffinity(0))
+    except (OSError, AttributeError):
+        pass
+    for key, path in (("isolated", "/sys/devices/system/cpu/isolated"),
+                      ("governor", "/sys/devices/system/cpu/cpu0/cpufreq/scaling_governor")):
+        try:
+            facts[key] = Path(path).read_text().strip()
+        except OSError:
+            facts[key] = None
+    try:
+        with open("/proc/self/status") as f:
+            facts["locked_kb"] = next((int(line.split()[1]) for line in f if line.startswith("VmLck:")), None)
+    except OSError:
+        facts["locked_kb"] = None
+    return facts
 
 
 def _safe(action: Callable[[], None], drives: DriveSet) -> None:
@@ -457,8 +650,17 @@ class _CommandPlane:
 
     def __init__(self, plane: CommandPlane, drives: DriveSet, stop: StopRequest, controller: Controller,
                  clock: Clock) -> None:
-        self.commands, self.start_distance = plane.mailbox, plane.start_distance
+        self.commands, self.start_distance, self.grace = plane.mailbox, plane.start_distance, plane.grace
         self.drives, self.stop, self.controller, self.clock = drives, stop, controller, clock
+
+    def check_mailbox(self) -> tuple[SafetyCode, str]:
+        """SIDECAR_LOST once the mailbox has been lost (its process dead) for more than
+        ``grace`` s: no remote ``stop`` can arrive any more. RT-safe (attribute reads)."""
+        commands = self.commands
+        if commands.lost and commands.lost_since is not None and time.monotonic() - commands.lost_since > self.grace:
+            return (SafetyCode.SIDECAR_LOST,
+                    f"no sidecar for more than {self.grace:g} s: the command plane (remote stop) is gone")
+        return SafetyCode.OK, ""
 
     def serve(self, fb: Any, k_traj: int, running: bool) -> tuple[int, bool]:
         """Carry out the mailbox's next command, if any, on the last feedback ``fb``; returns the
@@ -466,7 +668,10 @@ class _CommandPlane:
 
         A verb whose effect raises quick-stops the drives and is answered as failed.
         """
-        cmd = self.commands.poll_command()
+        commands = self.commands
+        if commands.lost:
+            return k_traj, running                 # nothing to poll; check_mailbox() decides
+        cmd = commands.poll_command()
         if cmd is None:
             return k_traj, running
         drives, verb = self.drives, cmd.verb

@@ -36,13 +36,16 @@ class LoopConfig:
     spin: float = setting(0.0002, unit="s",
                           doc="busy-wait this long before each deadline (sleep until deadline - spin, then spin)",
                           ge=0.0)
-    overrun: str = setting("catch_up", doc="after a cycle that ends past the next deadline: catch_up = run the "
-                           "late cycles back to back (cycle count = deadline count: right for plants stepped once per "
-                           "cycle, the sim and emulated drives); skip = jump to the next future deadline and count "
-                           "the skipped ones (keeps the phase of real time: right for real drives)",
+    overrun: str = setting("skip", doc="after a cycle that ends past the next deadline: skip = jump to the next "
+                           "future deadline and count the skipped ones; the reference follows the deadlines (wall "
+                           "time), right for real drives and the daemon; catch_up = run the late cycles back to back "
+                           "(cycle count = deadline count: for deterministic replays on stepped plants)",
                            choices=("skip", "catch_up"))
-    max_consecutive_misses: int = setting(5, unit="cycles",
-                                          doc="this many consecutive deadline misses -> safety stop", ge=1)
+    max_command_age: float = setting(0.1, unit="s", doc="safety stop when the newest torque command the drives "
+                                     "hold is older than this (the loop stalled); a shorter stall is a recorded "
+                                     "event. Keep it below drives.command_timeout, the drives' own timeout "
+                                     "(100 ms: above the 10-50 ms stalls of a loaded PC without an RT kernel)",
+                                     gt=0.0, le=1.0)
     stale_limit: int = setting(3, unit="cycles",
                                doc="a drive's feedback older than this many cycles -> safety stop", ge=1)
     divergence_limit: float = setting(0.005, unit="m", doc="estimator divergence: the estimated tool position "
@@ -60,9 +63,18 @@ class LoopConfig:
     hist_bin: float = setting(10e-6, unit="s", doc="bin width of the lateness histogram", gt=0.0)
     hist_max: float = setting(0.005, unit="s", doc="upper end of the lateness histogram (beyond: overflow count)",
                               gt=0.0)
+    gate_seconds: float = setting(1.0, unit="s", doc="start-up gate: before enabling the drives, run this long at "
+                                  "the period with the drives inactive, measure the platform (the run's timing "
+                                  "certificate) and refuse to enable when it cannot hold the period; 0 = no gate",
+                                  ge=0.0, le=60.0)
+    allow_degraded: bool = setting(False, doc="enable the drives even when the start-up gate finds that the "
+                                   "platform cannot hold the period (the certificate still says so)")
     realtime: RealtimeConfig = setting(RealtimeConfig(), doc="OS real-time measures (all off by default)")
 
     def validate(self) -> None:
+        if self.max_command_age < 2 * self.period:
+            raise ConfigError("max_command_age", f"must be >= 2 periods ({2 * self.period:g} s), "
+                              f"got {self.max_command_age:g}")
         if self.spin >= self.period:
             raise ConfigError("spin", f"must be < period ({self.period:g} s), got {self.spin:g}")
         if self.hist_max < self.hist_bin:

@@ -11,8 +11,10 @@ Checks, in the order the cycle meets them:
   ``loop.divergence_limit`` from the measured one for ``loop.divergence_cycles``
   consecutive cycles, or a non-finite estimate at once; ``loop.on_divergence``
   says whether that stops the robot or is counted and reported (``warn``);
-* after the cycle's timing — ``loop.max_consecutive_misses`` consecutive
-  deadline misses.
+* before the write — the command-age rule: the newest torque command the drives
+  hold older than ``loop.max_command_age`` (the loop stalled; a shorter stall is
+  only an event). Deadline misses themselves are statistics, not a stop: the
+  drives do not care when the loop woke, only how old their command is.
 
 On the first trip :meth:`Supervisor.trip` calls ``drives.quick_stop()`` at
 once (the same cycle that detected the condition), so every drive is
@@ -57,7 +59,7 @@ class Supervisor:
     def __init__(self, settings: LoopConfig, drives: DriveSet) -> None:
         self.drives = drives
         self.stale_limit = settings.stale_limit
-        self.max_misses = settings.max_consecutive_misses
+        self.max_command_age = settings.max_command_age
         self.divergence_limit = settings.divergence_limit
         self.divergence_cycles = settings.divergence_cycles
         self.divergence_stops = settings.on_divergence == "stop"
@@ -123,10 +125,11 @@ class Supervisor:
             return SafetyCode.NONFINITE, "torque command not finite"
         return SafetyCode.OK, ""
 
-    def check_misses(self, consecutive: int) -> tuple[SafetyCode, str]:
-        """``loop.max_consecutive_misses`` consecutive deadline misses trip. RT-safe."""
-        if consecutive >= self.max_misses:
-            return SafetyCode.DEADLINE_MISSES, f"{consecutive} consecutive deadline misses"
+    def check_command_age(self, age: float) -> tuple[SafetyCode, str]:
+        """The drives' command ``age`` s (just before a write) beyond ``loop.max_command_age`` trips. RT-safe."""
+        if age > self.max_command_age:
+            return (SafetyCode.COMMAND_AGE,
+                    f"command age {age * 1e3:.0f} ms > {self.max_command_age * 1e3:g} ms (loop stalled)")
         return SafetyCode.OK, ""
 
     # ------------------------------------------------------------------ trip

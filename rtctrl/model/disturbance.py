@@ -86,10 +86,10 @@ class DisturbanceGenerator:
     def envelope(self, t: float | np.ndarray) -> float | np.ndarray:
         """Amplitude factor g(t): cfg.gain on [window_start, window_end), 1 elsewhere."""
         c = self.cfg
-        if np.isscalar(t):
+        if isinstance(t, (int, float)):
             return float(c.gain) if c.window_start <= t < c.window_end else 1.0
-        t = np.asarray(t, dtype=float)
-        g = np.where((t >= c.window_start) & (t < c.window_end), c.gain, 1.0)
+        ts = np.asarray(t, dtype=float)
+        g = np.where((ts >= c.window_start) & (ts < c.window_end), c.gain, 1.0)
         return float(g) if g.ndim == 0 else g
 
     def sample(self, k: int) -> np.ndarray:
@@ -109,4 +109,4 @@ class DisturbanceGenerator:
             lo = b * _BLOCK
             hi = min(n, lo + _BLOCK)
             out[lo:hi] = fresh._block(b)[: hi - lo]
-        return self.envelope(np.arange(n) * self.Ts)[:, None] * out
+        return np.asarray(self.envelope(np.arange(n) * self.Ts))[:, None] * out

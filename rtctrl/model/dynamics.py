@@ -23,6 +23,7 @@ Two implementations:
 from __future__ import annotations
 
 import math
+from typing import overload
 
 import numpy as np
 
@@ -30,15 +31,20 @@ from rtctrl.model.kinematics import Kinematics, solve_sym2
 from rtctrl.model.params import RobotParams
 
 
-def tanhc(z: np.ndarray | float) -> np.ndarray | float:
-    """tanh(z)/z with its limit 1 at z = 0 (series below |z| < 1e-4, error < 1e-17)."""
-    if np.isscalar(z):
-        z = float(z)
-        return 1.0 - z * z / 3.0 if abs(z) < 1e-4 else math.tanh(z) / z
-    z = np.asarray(z, dtype=float)
-    small = np.abs(z) < 1e-4
-    safe = np.where(small, 1.0, z)
-    return np.where(small, 1.0 - z * z / 3.0, np.tanh(safe) / safe)
+@overload
+def tanhc(z: float | np.floating | np.integer) -> float: ...
+@overload
+def tanhc(z: np.ndarray) -> np.ndarray: ...
+def tanhc(z: np.ndarray | float | np.floating | np.integer) -> np.ndarray | float:
+    """tanh(z)/z with its limit 1 at z = 0 (series below |z| < 1e-4, error < 1e-17): a float for a
+    scalar, an array for an array."""
+    if isinstance(z, (int, float, np.floating, np.integer)):
+        x = float(z)
+        return 1.0 - x * x / 3.0 if abs(x) < 1e-4 else math.tanh(x) / x
+    za = np.asarray(z, dtype=float)
+    small = np.abs(za) < 1e-4
+    safe = np.where(small, 1.0, za)
+    return np.where(small, 1.0 - za * za / 3.0, np.tanh(safe) / safe)
 
 
 class Dynamics(Kinematics):

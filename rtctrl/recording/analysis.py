@@ -7,12 +7,30 @@ from typing import Any
 
 import numpy as np
 
+from rtctrl.errors import RecordingError
+from rtctrl.loop.settings import MAX_HIST_BINS
 from rtctrl.loop.stats import DEFAULT_BIN_WIDTH, DEFAULT_HIST_MAX, deadline_stats
 from rtctrl.metrics import disturbance_window, tracking_metrics
 from rtctrl.recording.reader import Recording
 
 
 _DISTURBANCE_KEYS = ("enabled", "gain", "window_start", "window_end")
+
+
+def _section(doc: Any, where: str) -> dict[str, Any]:
+    if doc is None:
+        return {}
+    if not isinstance(doc, dict):
+        raise RecordingError(f"{where} is not an object ({type(doc).__name__})")
+    return doc
+
+
+def _number(value: Any, where: str, *, positive: bool = False) -> float:
+    """A finite JSON number (not a bool) from the recording's metadata, else RecordingError."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or (positive and not value > 0):
+        raise RecordingError(f"{where} = {value!r:.40}: not a {'positive ' if positive else ''}finite number")
+    return float(value)
 
 
 def tracking_params(metadata: dict[str, dict[str, Any]], defaults_doc: dict[str, Any]) -> dict[str, Any]:
@@ -23,22 +41,40 @@ def tracking_params(metadata: dict[str, dict[str, Any]], defaults_doc: dict[str,
     ``defaults_doc``, the built-in configuration as a plain dict (``Config().to_dict()``).
     Returns ``period`` (s), ``window`` ((t_a, t_b) s or None, see
     :func:`rtctrl.metrics.disturbance_window`) and ``defaults``: the dotted keys that
-    came from the defaults (empty when the recording had them all).
+    came from the defaults (empty when the recording had them all). Raises
+    :class:`RecordingError` for a value of the wrong type (a damaged or foreign file).
     """
-    conf = metadata.get("rtctrl.config") or {}
-    loop, dist = conf.get("loop") or {}, conf.get("disturbance") or {}
+    conf = _section(metadata.get("rtctrl.config"), "rtctrl.config metadata")
+    loop = _section(conf.get("loop"), "rtctrl.config metadata: loop")
+    dist = _section(conf.get("disturbance"), "rtctrl.config metadata: disturbance")
     defaults = [] if "period" in loop else ["loop.period"]
-    period = float(loop.get("period", defaults_doc["loop"]["period"]))
+    period = _number(loop.get("period", defaults_doc["loop"]["period"]), "rtctrl.config metadata: loop.period",
+                     positive=True)
     defaults += [f"disturbance.{k}" for k in _DISTURBANCE_KEYS if k not in dist]
-    d = SimpleNamespace(**{k: dist.get(k, defaults_doc["disturbance"][k]) for k in _DISTURBANCE_KEYS})
-    window = disturbance_window(d)
+    values = {k: dist.get(k, defaults_doc["disturbance"][k]) for k in _DISTURBANCE_KEYS}
+    if not isinstance(values["enabled"], bool):
+        raise RecordingError(f"rtctrl.config metadata: disturbance.enabled = {values['enabled']!r:.40}: "
+                             "not a boolean")
+    for k in _DISTURBANCE_KEYS[1:]:
+        values[k] = _number(values[k], f"rtctrl.config metadata: disturbance.{k}")
+    window = disturbance_window(SimpleNamespace(**values))
     return {"period": period, "window": None if window is None else list(window), "defaults": defaults}
 
 
 def histogram_params(metadata: dict[str, dict[str, Any]]) -> tuple[float, float]:
-    """(bin width, upper end) of the lateness histogram the recorder used (defaults when unknown)."""
-    rec = metadata.get("rtctrl.recording", {})
-    return float(rec.get("hist_bin", DEFAULT_BIN_WIDTH)), float(rec.get("hist_max", DEFAULT_HIST_MAX))
+    """(bin width, upper end) of the lateness histogram the recorder used (defaults when unknown).
+
+    Raises :class:`RecordingError` for values no recorder can have written (not a number,
+    ``hist_bin`` > ``hist_max``, more than :data:`rtctrl.loop.settings.MAX_HIST_BINS` bins:
+    the histogram is allocated).
+    """
+    rec = _section(metadata.get("rtctrl.recording"), "rtctrl.recording metadata")
+    bin_width = _number(rec.get("hist_bin", DEFAULT_BIN_WIDTH), "rtctrl.recording metadata: hist_bin", positive=True)
+    hist_max = _number(rec.get("hist_max", DEFAULT_HIST_MAX), "rtctrl.recording metadata: hist_max", positive=True)
+    if hist_max < bin_width or hist_max / bin_width > MAX_HIST_BINS:
+        raise RecordingError(f"rtctrl.recording metadata: hist_max / hist_bin = {hist_max:g} / {bin_width:g}: "
+                             f"not between 1 and {MAX_HIST_BINS} bins")
+    return bin_width, hist_max
 
 
 def recording_stats(rec: Recording, defaults_doc: dict[str, Any]) -> dict[str, Any]:
@@ -48,7 +84,11 @@ def recording_stats(rec: Recording, defaults_doc: dict[str, Any]) -> dict[str, A
     ``stored`` the close-time ``rtctrl.deadline_stats`` metadata (None when absent) for
     comparison. JSON-ready.
     """
-    bin_width, hist_max = histogram_params(rec.metadata)
+    try:
+        bin_width, hist_max = histogram_params(rec.metadata)
+        tracking = recording_tracking(rec.cycles, rec.metadata, defaults_doc)
+    except RecordingError as exc:
+        raise RecordingError(f"{rec.path}: {exc}") from None
     cycles = rec.cycles
     return {
         "file": str(rec.path),
@@ -57,7 +97,7 @@ def recording_stats(rec: Recording, defaults_doc: dict[str, Any]) -> dict[str, A
         "last_cycle": int(cycles["cycle"][-1]) if len(cycles) else None,
         "duration": float(cycles["t_deadline"][-1] - cycles["t_deadline"][0]) if len(cycles) else 0.0,
         "deadline": deadline_stats(cycles, bin_width=bin_width, hist_max=hist_max),
-        "tracking": recording_tracking(cycles, rec.metadata, defaults_doc),
+        "tracking": tracking,
         "stored": rec.metadata.get("rtctrl.deadline_stats"),
     }
 

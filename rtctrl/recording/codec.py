@@ -26,13 +26,22 @@ from rtctrl.record import CYCLE_DTYPE
 _CONVERSIONS = {"f": "%r", "i": "%d", "u": "%d", "b": "%s"}
 
 
+def _fields(dtype: np.dtype) -> list[tuple[str, np.dtype, int]]:
+    """(name, field dtype, byte offset) of every field of a structured dtype, in order."""
+    if dtype.names is None or dtype.fields is None:
+        raise RecordingError(f"not a structured dtype: {dtype}")
+    return [(name, dtype.fields[name][0], dtype.fields[name][1]) for name in dtype.names]
+
+
 def _build(dtype: np.dtype) -> tuple[np.dtype, str, tuple[int, ...], dict[str, int]]:
-    names, formats, offsets, parts = [], [], [], []
+    names: list[str] = []
+    formats: list[np.dtype] = []
+    offsets: list[int] = []
+    parts: list[str] = []
     index: dict[str, int] = {}
-    for name in dtype.names:
+    for name, ft, off in _fields(dtype):
         if "nan" in name or "inf" in name:  # would collide with the non-finite rewrite below
             raise RecordingError(f"record field name {name!r} contains 'nan' or 'inf'")
-        ft, off = dtype.fields[name][:2]
         base = ft.base
         conv = _CONVERSIONS[base.kind]
         if ft.shape:
@@ -68,10 +77,10 @@ def flat_values(rec: np.void) -> tuple[Any, ...]:
 def encode_values(values: tuple[Any, ...]) -> bytes:
     """JSON message of a record given as :func:`flat_values`; NaN/inf -> null."""
     if _BOOLS:
-        values = list(values)
+        as_list = list(values)
         for i in _BOOLS:
-            values[i] = _JSON_BOOL[values[i]]
-        values = tuple(values)
+            as_list[i] = _JSON_BOOL[as_list[i]]
+        values = tuple(as_list)
     text = _TEMPLATE % values
     if "nan" in text or "inf" in text:
         text = text.replace("-inf", "null").replace("inf", "null").replace("nan", "null")
@@ -93,21 +102,72 @@ def cycle_to_json(rec: np.void) -> dict[str, Any]:
     return json.loads(encode_cycle(rec))
 
 
-def records_from_json(messages: Sequence[dict[str, Any]]) -> np.ndarray:
+def records_from_json(messages: Sequence[Any]) -> np.ndarray:
     """CYCLE_DTYPE array (shape (n,)) of decoded cycle messages, in the given order.
 
-    ``null`` floats come back as NaN. Raises :class:`RecordingError` naming a
-    missing field.
+    ``null`` floats come back as NaN. A field that recordings made before it existed lack
+    (:data:`ADDED_FIELDS`: ``seq``, ``command_age``) reads as absent from every message
+    of an old recording: ``seq`` then counts the messages, ``command_age`` is 0. Raises
+    :class:`RecordingError` naming the first message that is not a JSON object, lacks a
+    field, or holds a value that does not fit its field (wrong type, wrong array length,
+    out of range).
     """
     out = np.zeros(len(messages), dtype=CYCLE_DTYPE)
     if not messages:
         return out
-    for name in CYCLE_DTYPE.names:
-        ft = CYCLE_DTYPE.fields[name][0]
+    for i, m in enumerate(messages):
+        if not isinstance(m, dict):
+            raise RecordingError(f"cycle message {i} is not a JSON object ({type(m).__name__})")
+    for name, ft, _off in _COLUMNS:
+        if name in ADDED_FIELDS and all(name not in m for m in messages):
+            out[name] = np.arange(len(messages)) if name == "seq" else 0
+            continue
         try:
             column = [m[name] for m in messages]
         except KeyError:
             i = next(i for i, m in enumerate(messages) if name not in m)
             raise RecordingError(f"cycle message {i} has no field {name!r}") from None
-        out[name] = np.array(column, dtype=np.float64 if ft.base.kind == "f" else ft.base)
+        try:
+            out[name] = _column(column, ft)
+        except (TypeError, ValueError, OverflowError):
+            i, value = _first_bad(column, ft)
+            raise RecordingError(f"cycle message {i}: field {name!r} = {_short(value)} does not fit "
+                                 f"{_kind(ft)}") from None
     return out
+
+
+#: Fields added to CYCLE_DTYPE after recordings were made without them (timing issue: the
+#: consecutive counter and the command age); an old recording still reads.
+ADDED_FIELDS = ("seq", "command_age")
+
+#: (name, dtype, offset) of every CYCLE_DTYPE field.
+_COLUMNS = _fields(CYCLE_DTYPE)
+
+
+def _column(values: list[Any], ft: np.dtype) -> np.ndarray:
+    """``values`` (one per message) as an array of field type ``ft``; raises TypeError / ValueError /
+    OverflowError when one does not fit (an object, a non-numeric string, a ragged or wrong-length array,
+    an integer out of range, ...)."""
+    arr = np.array(values, dtype=np.float64 if ft.base.kind == "f" else ft.base)
+    if arr.shape[1:] != ft.shape:
+        raise ValueError(f"shape {arr.shape[1:]}, expected {ft.shape}")
+    return arr
+
+
+def _first_bad(values: list[Any], ft: np.dtype) -> tuple[int, Any]:
+    for i, v in enumerate(values):
+        try:
+            _column([v], ft)
+        except (TypeError, ValueError, OverflowError):
+            return i, v
+    return 0, values[0]  # only the combination failed (cannot happen for fixed shapes)
+
+
+def _kind(ft: np.dtype) -> str:
+    base = {"f": "a number or null", "b": "a boolean", "i": "an integer", "u": "an integer"}[ft.base.kind]
+    return f"an array of {int(np.prod(ft.shape))} x {base}" if ft.shape else base
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."

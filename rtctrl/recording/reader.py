@@ -1,34 +1,76 @@
-"""Reading a complete rtctrl recording back (truncated files: :mod:`rtctrl.recording.recover`)."""
+"""Reading a complete rtctrl recording back (truncated or damaged files: :mod:`rtctrl.recording.recover`).
+
+Hostile input is expected: a file that is missing, not a regular file, not
+MCAP, truncated, damaged anywhere (torn records, bad CRCs, garbage in the
+summary, undecodable JSON) or an MCAP file written by another tool is
+answered with one :class:`~rtctrl.errors.RecordingError` line, never another
+exception. Chunk CRCs are checked.
+"""
 from __future__ import annotations
 
 import json
+import os
+import stat
 import struct
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Iterable, Iterator
 
 import numpy as np
+import zstandard
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
+from mcap.reader import McapReader, make_reader
+from mcap.records import Channel
 
 from rtctrl.errors import RecordingError
 from rtctrl.recording.codec import records_from_json
-from rtctrl.recording.schemas import CYCLE_TOPIC, EVENTS_TOPIC, STATUS_TOPIC
-from rtctrl.recording.writer import decode_metadata
+from rtctrl.recording.schemas import CHANNELS, CYCLE_TOPIC, EVENTS_TOPIC, STATUS_TOPIC
 
 MAGIC = struct.pack("<8B", 137, 77, 67, 65, 80, 48, 13, 10)
+#: Footer record: opcode 0x02, length 20 (summary start, summary offset start, summary CRC).
+_FOOTER_HEAD = struct.pack("<BQ", 0x02, 20)
+_FOOTER_RECORD = len(_FOOTER_HEAD) + 20
+#: Prefix of every rtctrl metadata record name; those values are JSON text (writer.encode_metadata).
+RTCTRL_METADATA = "rtctrl."
+
+#: What the mcap library, zstandard and json raise on damaged or hostile bytes (a torn record, a bad
+#: CRC, a length or an offset pointing anywhere, a huge announced size, invalid UTF-8 or JSON, a
+#: JSON nesting bomb, a missing schema or channel id).
+DAMAGE: tuple[type[BaseException], ...] = (
+    McapError, ValueError, struct.error, OSError, EOFError, LookupError, ArithmeticError, TypeError,
+    zstandard.ZstdError, MemoryError, RecursionError)
+
+
+def one_line(exc: BaseException, limit: int = 200) -> str:
+    """``exc`` as one short line (``Type: message``; newlines folded, cut at ``limit`` characters)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if not isinstance(exc, (RecordingError, McapError)):
+        text = f"{type(exc).__name__}: {text}"
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def open_mcap(path: str | Path) -> IO[bytes]:
-    """Open ``path`` for reading after checking it exists and starts with the MCAP magic."""
+    """Open ``path`` for reading after checking it is a regular file that starts with the MCAP magic."""
     p = Path(path)
     try:
-        f = open(p, "rb")
+        st = os.stat(p)
     except FileNotFoundError:
         raise RecordingError(f"{p}: no such file") from None
     except OSError as exc:
         raise RecordingError(f"{p}: cannot open: {exc.strerror or exc}") from None
-    if f.read(len(MAGIC)) != MAGIC:
+    if not stat.S_ISREG(st.st_mode):  # a FIFO would block, a device never end, a directory not read
+        raise RecordingError(f"{p}: not a regular file")
+    try:
+        f = open(p, "rb")
+    except OSError as exc:
+        raise RecordingError(f"{p}: cannot open: {exc.strerror or exc}") from None
+    try:
+        magic = f.read(len(MAGIC))
+    except OSError as exc:
+        f.close()
+        raise RecordingError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    if magic != MAGIC:
         f.close()
         raise RecordingError(f"{p}: not an MCAP file (bad magic)")
     f.seek(0)
@@ -36,13 +78,60 @@ def open_mcap(path: str | Path) -> IO[bytes]:
 
 
 def _complete(f: IO[bytes], p: Path) -> None:
+    """Check that the file ends in a footer record and the closing magic (the writer closed it)."""
     f.seek(0, 2)
     size = f.tell()
-    f.seek(max(size - len(MAGIC), 0))
-    if size < 2 * len(MAGIC) or f.read(len(MAGIC)) != MAGIC:
+    if size <= 2 * len(MAGIC):
+        raise RecordingError(f"{p}: empty MCAP file ({size} bytes: no records)")
+    f.seek(max(size - len(MAGIC) - _FOOTER_RECORD, 0))
+    tail = f.read(len(MAGIC) + _FOOTER_RECORD)
+    if (size < 2 * len(MAGIC) + _FOOTER_RECORD or not tail.endswith(MAGIC)
+            or not tail.startswith(_FOOTER_HEAD)):
         raise RecordingError(f"{p}: truncated MCAP file (no footer; writer killed?) - "
                              f"run `rtctrl recover {p}`")
     f.seek(0)
+
+
+@contextmanager
+def _damage(p: Path, what: str) -> Iterator[None]:
+    """Turn whatever damaged bytes make the mcap library (or json) raise into one RecordingError line."""
+    try:
+        yield
+    except RecordingError:
+        raise
+    except DAMAGE as exc:
+        raise RecordingError(f"{p}: damaged MCAP file ({what}: {one_line(exc)}) - "
+                             f"`rtctrl recover {p}` keeps what is readable") from None
+
+
+def _reader(f: IO[bytes]) -> McapReader:
+    return make_reader(f, validate_crcs=True)
+
+
+def decode_json(data: bytes | str) -> Any:
+    """JSON text (UTF-8 bytes or str) -> value; raises ValueError / RecursionError on bad input."""
+    return json.loads(data.decode("utf-8") if isinstance(data, bytes) else data)
+
+
+def decode_metadata_record(name: str, data: dict[str, str]) -> dict[str, Any]:
+    """One metadata record: an ``rtctrl.*`` record's values decoded from JSON; any other record (another
+    tool's) kept as its raw strings. Raises ValueError / RecursionError for an rtctrl value that is not
+    JSON."""
+    if not name.startswith(RTCTRL_METADATA):
+        return dict(data)
+    out = {}
+    for k, v in data.items():
+        try:
+            out[k] = decode_json(v)
+        except (ValueError, RecursionError) as exc:
+            raise ValueError(f"metadata {name!r} key {k!r} is not JSON: {one_line(exc)}") from None
+    return out
+
+
+def is_rtctrl(channels: Iterable[Channel], metadata_names: Iterable[str]) -> bool:
+    """An rtctrl recording has an rtctrl channel or an ``rtctrl.*`` metadata record."""
+    return (any(c.topic in CHANNELS for c in channels)
+            or any(n.startswith(RTCTRL_METADATA) for n in metadata_names))
 
 
 @dataclass
@@ -51,7 +140,9 @@ class Recording:
 
     ``cycles``: CYCLE_DTYPE array (n,) in file order; ``cycle_log_time``: (n,)
     int64 ns; ``events`` / ``status``: decoded JSON dicts; ``metadata``: name ->
-    decoded document; ``counts``: topic -> number of messages.
+    decoded document (``rtctrl.*`` records; another tool's records keep their raw
+    strings); ``counts``: topic -> number of messages (every topic);
+    ``library``: the writer named in the MCAP header.
     """
 
     path: Path
@@ -61,51 +152,92 @@ class Recording:
     status: list[dict[str, Any]] = field(default_factory=list)
     metadata: dict[str, dict[str, Any]] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
+    library: str = ""
+
+
+def _raw_messages(reader: McapReader, topics: Iterable[str] | None) -> Iterator[tuple[str, int, bytes]]:
+    for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
+        yield channel.topic, message.log_time, message.data
+
+
+def _decode_message(p: Path, topic: str, index: int, data: bytes) -> Any:
+    try:
+        return decode_json(data)
+    except (ValueError, RecursionError) as exc:
+        raise RecordingError(f"{p}: damaged MCAP file (message {index} on {topic} is not JSON: "
+                             f"{one_line(exc)}) - `rtctrl recover {p}` keeps what is readable") from None
 
 
 def iter_json_messages(path: str | Path, topics: Iterable[str] | None = None) \
-        -> Iterator[tuple[str, int, dict[str, Any]]]:
+        -> Iterator[tuple[str, int, Any]]:
     """(topic, log_time ns, decoded message) of a complete recording, in file order."""
     p = Path(path)
     with open_mcap(p) as f:
         _complete(f, p)
-        try:
-            reader = make_reader(f)
-            for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
-                yield channel.topic, message.log_time, json.loads(message.data)
-        except (McapError, ValueError, struct.error) as exc:
-            raise RecordingError(f"{p}: unreadable MCAP file: {exc}") from None
+        with _damage(p, "messages"):
+            for i, (topic, log_time, data) in enumerate(_raw_messages(_reader(f), topics)):
+                yield topic, log_time, _decode_message(p, topic, i, data)
+
+
+def _read_metadata(reader: McapReader, p: Path) -> dict[str, dict[str, Any]]:
+    with _damage(p, "metadata"):
+        return {m.name: decode_metadata_record(m.name, m.metadata) for m in reader.iter_metadata()}
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, Any]]:
-    """name -> decoded document of every metadata record of a complete recording."""
+    """name -> decoded document of every metadata record of a complete recording (see :class:`Recording`)."""
     p = Path(path)
     with open_mcap(p) as f:
         _complete(f, p)
-        try:
-            return {m.name: decode_metadata(m.metadata) for m in make_reader(f).iter_metadata()}
-        except (McapError, ValueError, struct.error) as exc:
-            raise RecordingError(f"{p}: unreadable MCAP metadata: {exc}") from None
+        return _read_metadata(_reader(f), p)
 
 
 def read_recording(path: str | Path) -> Recording:
-    """Read a complete recording (raises :class:`RecordingError` for a missing, foreign or truncated file)."""
+    """Read a complete rtctrl recording.
+
+    Raises :class:`RecordingError` (one line) for a missing, foreign, truncated
+    or damaged file, or one whose rtctrl messages do not decode.
+    """
     p = Path(path)
-    cycles: list[dict[str, Any]] = []
-    log_times: list[int] = []
-    rec = Recording(path=p, cycles=np.zeros(0), cycle_log_time=np.zeros(0, dtype=np.int64),
-                    metadata=read_metadata(p))
-    counts = {CYCLE_TOPIC: 0, EVENTS_TOPIC: 0, STATUS_TOPIC: 0}
-    for topic, log_time, msg in iter_json_messages(p):
-        counts[topic] = counts.get(topic, 0) + 1
-        if topic == CYCLE_TOPIC:
-            cycles.append(msg)
-            log_times.append(log_time)
-        elif topic == EVENTS_TOPIC:
-            rec.events.append(msg)
-        elif topic == STATUS_TOPIC:
-            rec.status.append(msg)
-    rec.cycles = records_from_json(cycles)
+    with open_mcap(p) as f:
+        _complete(f, p)
+        reader = _reader(f)
+        with _damage(p, "header"):
+            library = reader.get_header().library
+        metadata = _read_metadata(reader, p)
+        with _damage(p, "summary"):
+            summary = reader.get_summary()
+        channels = list(summary.channels.values()) if summary is not None else []
+        if summary is not None and not is_rtctrl(channels, metadata):
+            topics = ", ".join(sorted({c.topic for c in channels})) or "none"
+            raise RecordingError(f"{p}: not an rtctrl recording (written by {library!r}; no rtctrl channel "
+                                 f"or metadata; channels: {topics[:120]})")
+        cycles: list[Any] = []
+        log_times: list[int] = []
+        rec = Recording(path=p, cycles=np.zeros(0), cycle_log_time=np.zeros(0, dtype=np.int64),
+                        metadata=metadata, library=library)
+        counts = {CYCLE_TOPIC: 0, EVENTS_TOPIC: 0, STATUS_TOPIC: 0}
+        with _damage(p, "messages"):
+            for topic, log_time, data in _raw_messages(reader, None):
+                counts[topic] = counts.get(topic, 0) + 1
+                if topic not in CHANNELS:
+                    continue  # another tool's channel in an rtctrl file: counted, not decoded
+                msg = _decode_message(p, topic, counts[topic] - 1, data)
+                if topic == CYCLE_TOPIC:
+                    cycles.append(msg)
+                    log_times.append(log_time)
+                    continue
+                if not isinstance(msg, dict):
+                    raise RecordingError(f"{p}: message {counts[topic] - 1} on {topic} is not a JSON object - "
+                                         f"`rtctrl recover {p}` keeps what is readable")
+                (rec.events if topic == EVENTS_TOPIC else rec.status).append(msg)
+    if summary is None and not is_rtctrl([], metadata) and not any(counts[t] for t in CHANNELS):
+        raise RecordingError(f"{p}: not an rtctrl recording (written by {library!r}; no rtctrl channel or "
+                             f"metadata)")
+    try:
+        rec.cycles = records_from_json(cycles)
+    except RecordingError as exc:
+        raise RecordingError(f"{p}: {exc} - `rtctrl recover {p}` keeps the messages that decode") from None
     rec.cycle_log_time = np.asarray(log_times, dtype=np.int64)
     rec.counts = counts
     return rec

@@ -30,6 +30,7 @@ _DRAFT = "https://json-schema.org/draft/2020-12/schema"
 #: Description (with unit) of every CYCLE_DTYPE field, shown by Foxglove.
 CYCLE_FIELD_DOCS: dict[str, str] = {
     "cycle": "deadline index k (t_deadline = t0 + k T); a gap means skipped deadlines",
+    "seq": "consecutive number of the executed cycle (0, 1, 2, ... without gaps)",
     "t_deadline": "absolute deadline (release time) of the cycle, s, loop clock",
     "t_wake": "time the loop woke for the cycle, s, loop clock",
     "lateness": "wake-up lateness t_wake - t_deadline, s",
@@ -39,6 +40,7 @@ CYCLE_FIELD_DOCS: dict[str, str] = {
     "d_total": "read start to write end, s",
     "missed": "the cycle finished after the next deadline",
     "skipped": "deadlines skipped just before this cycle (overrun policy skip)",
+    "command_age": "age of the newest torque command the drives hold, at this cycle's write (or wake), s",
     "y": "measured tool position [px, py] (FK of the encoder angles), m",
     "xhat": "state estimate [px, py, vx, vy], m and m/s",
     "r": "reference tool position [px, py], m",
@@ -68,9 +70,12 @@ def _scalar_schema(dt: np.dtype) -> dict[str, Any]:
 
 
 def _cycle_schema() -> dict[str, Any]:
+    names, fields = CYCLE_DTYPE.names, CYCLE_DTYPE.fields
+    if names is None or fields is None:
+        raise TypeError("CYCLE_DTYPE must be a structured dtype")
     props: dict[str, Any] = {}
-    for name in CYCLE_DTYPE.names:
-        ft = CYCLE_DTYPE.fields[name][0]
+    for name in names:
+        ft = fields[name][0]
         if ft.shape:
             n = int(np.prod(ft.shape))
             prop = {"type": "array", "items": _scalar_schema(ft.base), "minItems": n, "maxItems": n}
@@ -86,7 +91,7 @@ def _cycle_schema() -> dict[str, Any]:
         "description": "one control cycle: timing, measurement, estimate, reference, torques, drive states",
         "type": "object",
         "properties": props,
-        "required": list(CYCLE_DTYPE.names),
+        "required": list(names),
         "additionalProperties": False,
     }
 

@@ -36,6 +36,7 @@ from typing import IO, Any, Callable
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
+from rtctrl.record import SolverStatus
 from rtctrl.errors import RecordingError
 from rtctrl.loop.stats import DEFAULT_BIN_WIDTH, DEFAULT_HIST_MAX, DeadlineStats
 from rtctrl.recording.codec import SCALAR_INDEX, encode_values, flat_values
@@ -49,8 +50,10 @@ LIBRARY = "rtctrl-recorder/1"
 #: Bytes a Message record adds to its payload inside a chunk (opcode, length, channel, sequence, 2 times).
 _MESSAGE_OVERHEAD = 1 + 8 + 2 + 4 + 8 + 8
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
-_I_CYCLE, _I_SKIPPED, _I_T, _I_LATENESS, _I_COMPUTE, _I_TOTAL, _I_MISSED = (
-    SCALAR_INDEX[k] for k in ("cycle", "skipped", "t_deadline", "lateness", "d_compute", "d_total", "missed"))
+_I_CYCLE, _I_SKIPPED, _I_T, _I_LATENESS, _I_COMPUTE, _I_TOTAL, _I_MISSED, _I_SOLVER, _I_AGE = (
+    SCALAR_INDEX[k] for k in ("cycle", "skipped", "t_deadline", "lateness", "d_compute", "d_total", "missed",
+                              "solver_status", "command_age"))
+_FALLBACK = int(SolverStatus.FALLBACK)
 
 
 def _jsonable(value: Any) -> Any:
@@ -122,7 +125,9 @@ class Recorder:
     CLOCK_MONOTONIC loop; pass ``time.time() - t0`` for a simulated clock
     starting at t0); ``settings``: the ``recording`` config section (default:
     its defaults); ``hist_bin`` / ``hist_max``: the loop's lateness histogram
-    (``loop.hist_bin`` / ``hist_max``).
+    (``loop.hist_bin`` / ``hist_max``); ``stats_keep``: cycles whose durations are kept for exact
+    percentiles in ``rtctrl.deadline_stats`` (None = all: memory grows with the run; an int bounds
+    it, the histogram percentiles of :mod:`rtctrl.loop.stats` beyond).
 
     Not thread-safe; lives in the sidecar process, never in the loop. Raises
     :class:`RecordingError` when the file cannot be created or written.
@@ -132,7 +137,7 @@ class Recorder:
                  host: dict[str, Any] | None = None, run_info: dict[str, Any] | None = None,
                  settings: RecordingConfig | None = None, time_offset: float | None = None,
                  hist_bin: float = DEFAULT_BIN_WIDTH, hist_max: float = DEFAULT_HIST_MAX,
-                 wall_clock: Callable[[], float] = time.monotonic) -> None:
+                 wall_clock: Callable[[], float] = time.monotonic, stats_keep: int | None = None) -> None:
         self.path = Path(path)
         self.settings = settings if settings is not None else RecordingConfig()
         self._wall = wall_clock
@@ -141,7 +146,7 @@ class Recorder:
         self._chunk_time = float(self.settings.chunk_time)
         self._chunk_time_ns = int(round(self._chunk_time * 1e9))
         self._chunk_size = int(self.settings.chunk_size)
-        self._stats = DeadlineStats(hist_bin, hist_max, keep=None)
+        self._stats = DeadlineStats(hist_bin, hist_max, keep=stats_keep)  # None: exact percentiles, growing
         self._closed = False
         # open chunk bookkeeping: wall time and log time of its first message, payload bytes
         self._chunk_wall: float | None = None
@@ -164,7 +169,7 @@ class Recorder:
         try:
             self._io(self._start, config_doc, design, host, run_info, offset, hist_bin, hist_max)
         except BaseException:
-            self._file.close()
+            self.discard()  # a failed start leaves no broken file behind
             raise
 
     # ------------------------------------------------------------------ writing
@@ -228,7 +233,8 @@ class Recorder:
                 self.lost_cycles += gap
         self.last_cycle = cycle
         # same accounting as DeadlineStats.add_record, from the values already extracted
-        self._stats.add(v[_I_LATENESS], v[_I_COMPUTE], v[_I_TOTAL], v[_I_MISSED], v[_I_SKIPPED])
+        self._stats.add(v[_I_LATENESS], v[_I_COMPUTE], v[_I_TOTAL], v[_I_MISSED], v[_I_SKIPPED],
+                        v[_I_SOLVER] == _FALLBACK, v[_I_AGE])
         self.cycles += 1
         self._add(self._cycle_ch, self._offset_ns + int(round(v[_I_T] * 1e9)), encode_values(v), cycle)
 
@@ -291,6 +297,23 @@ class Recorder:
             self._io(os.fsync, self._file.fileno())
         finally:
             self._file.close()
+
+    def abort(self) -> None:
+        """Stop writing after a write failure (disk full): close the file without the footer
+        (idempotent; the file stays, truncated, for ``rtctrl recover``; nothing raises)."""
+        self._closed = True
+        try:
+            self._file.close()
+        except OSError:
+            pass  # the buffered tail could not be written either; the descriptor is closed all the same
+
+    def discard(self) -> None:
+        """Abort and remove the file (a start that failed: the recording holds no run)."""
+        self.abort()
+        try:
+            self.path.unlink()
+        except OSError:
+            pass
 
     @property
     def closed(self) -> bool:

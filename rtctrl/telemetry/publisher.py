@@ -75,6 +75,12 @@ class Publisher:
     def event(self, t: float, kind: str, text: str, data: dict | None) -> None:
         self._events.put(dumps({"t": t, "kind": kind, "text": text, "data": data}))
 
+    def events_matched(self) -> bool:
+        """Whether a subscriber of the events key is connected now (a restarted daemon's first event waits
+        for one, within a bound: subscribers reconnect to a new process after a while)."""
+        status: Any = self._events.matching_status   # a MatchingStatus (the stub says bool)
+        return bool(status.matching)
+
     def serve(self) -> int:
         """Answer the stats / config queries that arrived; returns how many."""
         n = 0

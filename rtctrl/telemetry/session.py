@@ -10,6 +10,7 @@ session that listens nowhere and connects to the daemon's endpoints.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Sequence
 
@@ -69,6 +70,30 @@ def daemon_config(tcfg: TelemetryConfig) -> zenoh.Config:
     return _base(tcfg.mode, tcfg.listen, tcfg.connect, tcfg.multicast_scouting, tcfg.gossip_scouting)
 
 
+def daemon_key(tcfg: TelemetryConfig) -> str:
+    """The config key a failure to open the daemon's session is about: its zenoh file, else its endpoints."""
+    return "telemetry.zenoh_config" if tcfg.zenoh_config is not None else "telemetry.listen"
+
+
+def open_daemon_session(tcfg: TelemetryConfig) -> zenoh.Session:
+    """The daemon's session (:func:`daemon_config`); errors name ``telemetry.listen`` / ``telemetry.zenoh_config``."""
+    return open_session(daemon_config(tcfg), key=daemon_key(tcfg))
+
+
+def check_name_free(session: zenoh.Session, name: str, timeout: float = 1.0) -> None:
+    """Raise :class:`TelemetryError` (naming ``telemetry.name``) when a live daemon on the zenoh network
+    this session joined already holds the liveliness token ``rtctrl/<name>/alive``."""
+    key = Keys(name).alive
+    try:
+        holders = [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout) if r.ok is not None]
+    except Exception as exc:  # noqa: BLE001 - zenoh.ZError
+        raise TelemetryError(f"telemetry.name: cannot ask the zenoh network whether {name!r} is free: "
+                             f"{_reason(str(exc))}") from None
+    if holders:
+        raise TelemetryError(f"telemetry.name: robot name {name!r} is already held by a live daemon on this zenoh "
+                             f"network (liveliness token {key}): give each daemon its own telemetry.name")
+
+
 def _reachable(endpoint: str) -> str:
     """A listen endpoint as a connect endpoint: a wildcard address becomes loopback."""
     return endpoint.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
@@ -91,9 +116,29 @@ def client_config(tcfg: TelemetryConfig, *, connect: Sequence[str] = (), zenoh_c
     return _base(mode, (), endpoints, False, False)
 
 
-def open_session(zc: zenoh.Config) -> zenoh.Session:
-    """Open a zenoh session; a failure (port in use, bad endpoint) -> :class:`TelemetryError`."""
+def _reason(message: str) -> str:
+    """A zenoh error message without its source locations (``... at /root/.cargo/...rs:61.``)."""
+    text = re.sub(r"\s+at /\S+?\.rs:\d+\.?", "", message)
+    return " ".join(text.split())
+
+
+def describe_open_error(message: str, key: str) -> str:
+    """One line naming ``key`` for a failed ``zenoh.open`` (``message``: zenoh's error text)."""
+    reason = _reason(message)
+    endpoint = re.search(r"bound to (\S+?):? \[", reason)
+    where = endpoint.group(1) if endpoint else "a listen endpoint"
+    if "Address already in use" in reason:
+        return (f"{key}: {where} is already in use (another daemon or program listens there; "
+                f"give this daemon a free port): {reason}")
+    if "listener" in reason.lower():
+        return f"{key}: cannot listen on {where}: {reason}"
+    return f"{key}: cannot open the zenoh session: {reason}"
+
+
+def open_session(zc: zenoh.Config, key: str = "telemetry") -> zenoh.Session:
+    """Open a zenoh session; a failure (port in use, bad endpoint) -> :class:`TelemetryError` whose one
+    line names ``key``, the config key (or option) the session came from."""
     try:
         return zenoh.open(zc)
     except Exception as exc:  # zenoh.ZError carries the reason (e.g. address in use)
-        raise TelemetryError(f"cannot open the zenoh session: {exc}") from None
+        raise TelemetryError(describe_open_error(str(exc), key)) from None

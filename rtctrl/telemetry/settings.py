@@ -39,10 +39,17 @@ class TelemetryConfig:
                               "(1 = every cycle; the recorder always gets every cycle)", ge=1)
     status_period: float = setting(1.0, unit="s", doc="period of rtctrl/<name>/status", gt=0.0, le=60.0)
     ring_capacity: int = setting(8192, unit="records", doc="shared-memory ring between loop and sidecar; when "
-                                 "the sidecar falls this far behind, records are dropped and counted", ge=16)
+                                 "the sidecar falls this far behind, records are dropped and counted "
+                                 "(300 B per record)", ge=16, le=1048576)
     sidecar_nice: int = setting(10, doc="nice value of the sidecar process (0..19; higher = yields the CPU to "
                                 "the loop sooner; it also avoids the loop's CPU when loop.realtime.cpu is set)",
                                 ge=0, le=19)
+    sidecar_restarts: int = setting(3, doc="times a sidecar that died (or hung) is restarted during one run, each "
+                                    "time with a new recording file <stem>-2.mcap, -3 ... that continues the run; "
+                                    "0 = never", ge=0, le=100)
+    sidecar_grace: float = setting(0.5, unit="s", doc="with the command plane on: the loop brings the robot to "
+                                   "a safe stop when no sidecar (hence no remote stop) has been alive for this long",
+                                   gt=0.0, le=10.0)
     commands: bool = setting(False, doc="serve the command plane rtctrl/<name>/cmd/<verb> (off by default; "
                              "restrict who may send with zenoh access control, see config/zenoh-acl.json5); "
                              "the loop then runs until a stop command or a signal, holding the trajectory's "
