@@ -1,4 +1,4 @@
-"""Per-cycle compute of every controller, modified / conventional MPC ratio, and OSQP on the same MPC.
+"""Per-cycle compute of every controller, modified / conventional MPC ratio, OSQP / DAQP on the same MPC.
 
 Run:  python benchmarks/bench_control.py [--quick | --full] [--kalman-gains]
 
@@ -14,10 +14,15 @@ What is timed, all in one process with BLAS pinned to one thread (threadpoolctl)
    snapshot every few cycles, solved (a) by our structured Cholesky solve and (b) by OSQP
    (warm-started, matrices updated in place: what a user would do), at OSQP's default
    tolerances and at tight ones; accuracy = max |U − U_ours| / max |U_ours|.
+4. ``controller.limits = horizon`` (the box on all N moves): the default kind on the S at a
+   tight u_max (TIGHT_U_MAX), update() with and without the QP, and every QP it solved,
+   captured in order, solved again by our in-cycle solver (DAQP workspace, warm-started),
+   DAQP cold, OSQP (warm) and Clarabel (the reference for the accuracy).
 
-Targets (issue 4): default controller p99 <= 400 µs; ratio <= 1.15; ours >= 3x OSQP at
-equal accuracy. The gains are the SDP designs (rtctrl.aniso.robot_design) when available,
-else (or with --kalman-gains) the classical LQR/Kalman gains.
+Targets (issue 12): default controller p99 <= 150 µs on a quiet machine; modified /
+conventional <= 1.10 (paired); issue 4: ours >= 3x OSQP at equal accuracy. The gains are the
+SDP designs (rtctrl.aniso.robot_design) when available, else (or with --kalman-gains) the
+classical LQR/Kalman gains.
 
 Before/after (``--baseline REV``): ``controller.update()`` per kind (default: the default
 kind mpc_ha_reference, mpc, ha and computed_torque; ``--kinds``) on REV's tree (exported to a
@@ -58,8 +63,11 @@ from rtctrl.model.trajectory import Reference  # noqa: E402
 from sim_hw.plant import Plant  # noqa: E402
 
 BLOCK = 25          # cycles per kind before switching to the next kind
-KINDS = ("mpc_ha_reference", "mpc_ha_reference/qr", "mpc_ha_reference/reduced", "mpc_ha_attenuation",
-         "mpc", "mpc/qr", "mpc/reduced", "mpc_tuned", "ha", "h2", "hinf", "computed_torque")
+KINDS = ("mpc_ha_reference", "mpc_ha_reference/qr", "mpc_ha_reference/reduced", "mpc_ha_reference/horizon",
+         "mpc_ha_attenuation", "mpc", "mpc/qr", "mpc/reduced", "mpc_tuned", "ha", "h2", "hinf", "computed_torque")
+#: name suffix -> controller settings of that variant
+VARIANTS = {"": {}, "qr": {"solver": "qr"}, "reduced": {"solver": "reduced"}, "horizon": {"limits": "horizon"}}
+TIGHT_U_MAX = 0.04  # N m: the horizon-box benchmark's limit (the S then leaves the box in ~15 % of the cycles)
 
 
 def with_controller(cfg, **kw):
@@ -99,8 +107,8 @@ def run_cycles(cfg, make, steps: int):
     Ts = cfg.loop.period
     loops = {}
     for name in KINDS:
-        kind, _, solver = name.partition("/")
-        ctl = make(with_controller(cfg, kind=kind, **({"solver": solver} if solver else {})))
+        kind, _, variant = name.partition("/")
+        ctl = make(with_controller(cfg, kind=kind, **VARIANTS[variant]))
         plant = Plant(robot, cfg.plant, Ts, DisturbanceGenerator(cfg.disturbance, Ts, 7), 7)
         plant.reset(ref.p0)
         fb = Feedback(4)
@@ -138,8 +146,8 @@ def bench_osqp(cfg, ctl, snaps, u_max):
 
     cc = cfg.controller
     law = ctl.problem
-    pbs = {s: MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, cc.q_du, law.pred.K_x, law.K_r, solver=s)
-           for s in ("cholesky", "reduced")}
+    pbs = {s: MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, cc.q_du, law.K_x, law.K_r, solver=s,
+                         keep_hessian=True) for s in ("cholesky", "reduced")}
     pb = pbs["cholesky"]
     nu = pb.nu
     ours = {s: [] for s in pbs}
@@ -154,10 +162,9 @@ def bench_osqp(cfg, ctl, snaps, u_max):
         pb.build(A, B)
         U = pb.solve(x, R)[0].copy()
         Us.append(U)
-        H = pb._S.T @ pb._S                                  # the same Hessian, formed again
-        H[np.diag_indices(nu)] += pb._qu2
+        H, g, _ = pb.qp_data()                               # the same Hessian (ours, not timed for OSQP)
         scale = 1.0 / np.mean(np.diag(H))                    # O(1) data for OSQP's tolerances
-        Hs.append((scale * H, scale * (pb._S.T @ pb._b)))
+        Hs.append((scale * H, scale * g))
         red = pbs["reduced"]
         red.build(A, B)
         assert np.abs(red.solve(x, R)[0] - U).max() <= 1e-9 * np.abs(U).max()
@@ -186,6 +193,121 @@ def bench_osqp(cfg, ctl, snaps, u_max):
     return ours, results
 
 
+def tight_loop(cfg, make, steps: int, capture: bool = False):
+    """The default kind with limits = horizon at u_max = TIGHT_U_MAX on the disturbed S: update()
+    times [µs], and (``capture``: a second, identical run) a copy (H, g, lb, ub) of every QP its
+    limiter solved, in order (the warm-start sequence the loop sees)."""
+    c = with_controller(cfg, limits="horizon")
+    c = dataclasses.replace(c, robot=dataclasses.replace(c.robot, u_max=TIGHT_U_MAX))
+    robot, ref = Robot(c.robot), Reference(c.trajectory)
+    ctl = make(c)
+    qp, qps = ctl.limiter._qp, []
+    if capture:
+        solve = qp.solve
+
+        def copy_and_solve(H, g, U):
+            qps.append((H.copy(), g.copy(), qp.lb.copy(), qp.ub.copy()))
+            return solve(H, g, U)
+        qp.solve = copy_and_solve
+    plant = Plant(robot, c.plant, c.loop.period, DisturbanceGenerator(c.disturbance, c.loop.period, 7), 7)
+    plant.reset(ref.p0)
+    fb = Feedback(4)
+    fb.angle[:] = plant.encoder_angles()
+    ctl.reset(fb.angle.copy(), 0.0)
+    rec = new_records(1)[0]
+    times = np.zeros(steps)
+    active = np.zeros(steps, dtype=bool)
+    for k in range(steps):
+        fb.angle[:] = plant.encoder_angles()
+        n = qp.solves
+        t0 = time.perf_counter_ns()
+        u = ctl.update(k, fb, rec)
+        times[k] = (time.perf_counter_ns() - t0) * 1e-3
+        active[k] = qp.solves > n
+        plant.step(u)
+    return times, active, qps
+
+
+def bench_horizon(qps):
+    """The captured horizon-box QPs (min ½UᵀHU − gᵀU, lb <= U <= ub, N·m variables) by: ours (DAQP
+    workspace, warm-started along the sequence, as in the cycle), DAQP cold (one-shot daqp.solve),
+    OSQP (warm-started, matrices updated in place) and Clarabel (interior point, fresh per QP; tight
+    tolerances: the reference). Returns {label: (times µs, max |U − U_ref| N m, iterations)}."""
+    import clarabel
+    import daqp
+    import osqp
+    import scipy.sparse as sp
+
+    from rtctrl.control.torque_limits import HorizonBox
+
+    nu = qps[0][0].shape[0]
+    P0 = sp.csc_matrix(np.triu(np.ones((nu, nu))))
+    cols = np.repeat(np.arange(nu), np.diff(P0.indptr))
+    rows = P0.indices
+    eye = sp.identity(nu, format="csc")
+    # Clarabel and OSQP get H, g scaled to a unit mean diagonal: their tolerances are absolute and
+    # this H is ~1e-6 (unscaled, Clarabel at tol 1e-12 leaves KKT residuals of 1e-7, U off by 3e-4 N m)
+    qps_s = [(H / np.mean(np.diag(H)), g / np.mean(np.diag(H)), lb, ub) for H, g, lb, ub in qps]
+    ref, t_cl, it_cl = [], [], []
+    cl_set = clarabel.DefaultSettings()
+    cl_set.verbose = False
+    cl_set.tol_gap_abs = cl_set.tol_gap_rel = cl_set.tol_feas = 1e-12
+    cones = [clarabel.NonnegativeConeT(2 * nu)]
+    Acl = sp.vstack([eye, -eye], format="csc")
+    for H, g, lb, ub in qps_s:
+        t0 = time.perf_counter_ns()
+        sol = clarabel.DefaultSolver(sp.csc_matrix(np.triu(H)), -g, Acl, np.concatenate([ub, -lb]), cones,
+                                     cl_set).solve()
+        t_cl.append((time.perf_counter_ns() - t0) * 1e-3)
+        assert str(sol.status) == "Solved", sol.status
+        ref.append(np.clip(np.array(sol.x), lb, ub))
+        it_cl.append(sol.iterations)
+    out = {}
+
+    def record(label, ts, Us, its):
+        out[label] = (np.array(ts), max(float(np.abs(U - r).max()) for U, r in zip(Us, ref)), np.array(its))
+
+    qp = HorizonBox(nu, 8 * (nu // 4))
+    U = np.empty(nu)
+    ts, Us, its = [], [], []
+    for H, g, lb, ub in qps:
+        qp.lb[:], qp.ub[:] = lb, ub
+        t0 = time.perf_counter_ns()
+        ok = qp.solve(H, g, U) is not None
+        ts.append((time.perf_counter_ns() - t0) * 1e-3)
+        assert ok
+        Us.append(U.copy())
+        its.append(qp.iterations)
+    record("ours: DAQP workspace, warm", ts, Us, its)
+    ts, Us, its = [], [], []
+    A0 = np.zeros((0, nu))
+    for H, g, lb, ub in qps:
+        t0 = time.perf_counter_ns()
+        x, _, flag, info = daqp.solve(H, -g, A0, ub, lb, primal_tol=1e-10)
+        ts.append((time.perf_counter_ns() - t0) * 1e-3)
+        Us.append(np.array(x))
+        its.append(info["iterations"])
+    record("DAQP cold (daqp.solve)", ts, Us, its)
+    for label, settings in (("OSQP default (eps 1e-3), warm", {}),
+                            ("OSQP tight (eps 1e-10), warm", {"eps_abs": 1e-10, "eps_rel": 1e-10,
+                                                              "max_iter": 100000, "polish": True})):
+        H, g, lb, ub = qps_s[0]
+        solver = osqp.OSQP()
+        solver.setup(sp.csc_matrix((H[rows, cols], P0.indices, P0.indptr), shape=(nu, nu)), -g, eye, lb, ub,
+                     verbose=False, warm_starting=True, **settings)
+        ts, Us, its = [], [], []
+        for H, g, lb, ub in qps_s:
+            t0 = time.perf_counter_ns()
+            solver.update(Px=H[rows, cols], q=-g, l=lb, u=ub)
+            res = solver.solve()
+            ts.append((time.perf_counter_ns() - t0) * 1e-3)
+            Us.append(res.x)
+            its.append(res.info.iter)
+        record(label, ts, Us, its)
+    out["Clarabel (reference, tol 1e-12)"] = (np.array(t_cl), 0.0, np.array(it_cl))
+    return out
+
+
 def breakdown(ctl, fb_angle, reps: int = 2000) -> list[tuple[str, float, float]]:
     """Median / p99 [µs] of the parts of the default controller's cycle, on one cycle's data."""
     est, pb = ctl.estimator, ctl.problem
@@ -197,8 +319,8 @@ def breakdown(ctl, fb_angle, reps: int = 2000) -> list[tuple[str, float, float]]
         "FK (4 encoders -> y)": lambda: ctl.robot.fk(fb_angle),
         "estimator correct + predict": lambda: (est.correct(y), est.predict(ctl.A, ctl.B, u, u)),
         "model update A(x), B(x) (ZOH)": lambda: ctl.robot.sdc_discrete_into(x, ctl.Ts, ctl.A, ctl.B),
-        "prediction matrices (build)": lambda: pb.build(ctl.A, ctl.B),
-        "solve (b, normal eqs, Cholesky)": lambda: pb.solve(x, ctl.R),
+        "build (H, Cholesky factor)": lambda: pb.build(ctl.A, ctl.B),
+        "solve (g, b'b, dpotrs)": lambda: pb.solve(x, ctl.R),
     }
     out = []
     for name, f in parts.items():
@@ -304,9 +426,10 @@ def main() -> int:
     ratio = mod / conv
     print(f"\nmodified / conventional MPC: ratio of medians {np.median(mod) / np.median(conv):.3f}, "
           f"median of paired ratios {np.median(ratio):.3f}, ratio of p99 "
-          f"{np.percentile(mod, 99) / np.percentile(conv, 99):.3f}   (target <= 1.15)")
+          f"{np.percentile(mod, 99) / np.percentile(conv, 99):.3f}   (target <= 1.10)")
     p99 = np.percentile(mod, 99)
-    print(f"default controller p99 = {p99:.1f} µs (target <= 400 µs): {'OK' if p99 <= 400 else 'MISSED'}")
+    print(f"default controller p99 = {p99:.1f} µs (target <= 150 µs on a quiet machine): "
+          f"{'OK' if p99 <= 150 else 'MISSED'}; {load_text()}")
 
     print("\nparts of the default controller's cycle [µs] (median, p99)")
     for name, med, p in breakdown(ctl, angle):
@@ -325,7 +448,31 @@ def main() -> int:
         print(f"{label:34s} {med:8.1f} {p99q:8.1f} {err.max():12.2e} {int(np.median(it)):6d} "
               f"{med / med_o:11.1f}x")
     print("(OSQP times are update + solve only: the Hessian it is given comes from our build, not counted)")
+
+    t_tight, active, _ = tight_loop(cfg, make, steps)
+    _, _, qps = tight_loop(cfg, make, steps, capture=True)
+    t_on, t_off = t_tight[skip:][active[skip:]], t_tight[skip:][~active[skip:]]
+    print(f"\nlimits = horizon, u_max = {TIGHT_U_MAX} N m, default kind, {steps} cycles: the plan left the box in "
+          f"{active.sum()} cycles; controller.update() [µs] median / p99: with the QP "
+          f"{np.median(t_on):.1f} / {np.percentile(t_on, 99):.1f}, without {np.median(t_off):.1f} / "
+          f"{np.percentile(t_off, 99):.1f}")
+    res = bench_horizon(qps)
+    print(f"the same {len(qps)} horizon-box QPs ({qps[0][0].shape[0]} variables, box on every move) [µs]")
+    print(f"{'solver':34s} {'median':>8s} {'p99':>8s} {'max |dU| N m':>13s} {'iters':>6s} {'/ ours':>7s}")
+    med_h = float(np.median(res["ours: DAQP workspace, warm"][0]))
+    for label, (t, err, it) in res.items():
+        print(f"{label:34s} {np.median(t):8.1f} {np.percentile(t, 99):8.1f} {err:13.1e} {int(np.median(it)):6d} "
+              f"{np.median(t) / med_h:6.1f}x")
+    print("(H and g come from our build in every case; errors against Clarabel at tol 1e-12 on the scaled QP;\n"
+          " ours and DAQP cold: unscaled, as in the cycle)")
+    print(load_text())
     return 0
+
+
+def load_text() -> str:
+    import os
+
+    return "load average " + " ".join(f"{x:.2f}" for x in os.getloadavg()) + f" on {os.cpu_count()} CPUs"
 
 
 if __name__ == "__main__":

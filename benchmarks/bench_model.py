@@ -9,7 +9,8 @@ Prints, side by side:
 * offline simulation (``rtctrl simulate``; here :func:`rtctrl.compare.runner.run_controller`
   over :func:`rtctrl.assembly.simulate`: the daemon's loop on a simulated clock, sim drives,
   nonlinear plant, true-position sink) at the 2 ms period, as a multiple of real time, for the
-  computed-torque placeholder and for the default controller.
+  computed-torque placeholder and for the default controller, on the plant and on the reference
+  plant it replaced (``tests/plant_reference.py``), interleaved in one run.
 BLAS is pinned to one thread (threadpoolctl), as in the real-time process.
 
     python benchmarks/bench_model.py [--quick | --full]
@@ -26,12 +27,15 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))   # the reference plant
 
 from rtctrl import config  # noqa: E402
 from rtctrl.assembly import build_controller  # noqa: E402
 from rtctrl.compare.runner import run_controller  # noqa: E402
 from rtctrl.model import Robot  # noqa: E402
 from rtctrl.model.trajectory import Reference  # noqa: E402
+from plant_reference import ReferencePlant  # noqa: E402
+from sim_hw.plant import Plant as _FAST_PLANT  # noqa: E402
 
 
 def _time(fn, args_list, repeat):
@@ -98,23 +102,35 @@ def main() -> int:
         print("target: model update p99 <= 100 us")
         print()
         print("offline simulation through the loop runner (simulated clock, sim drives), sine-S, Ts = 2 ms, "
-              "7 s simulated:")
+              "7 s simulated; new plant (fused stages, one sensor geometry per step) against the reference "
+              "plant it replaced (tests/plant_reference.py), runs interleaved; x real time = simulated / "
+              "elapsed (median), paired = median over the back-to-back pairs of new/old speed:")
+        print(f"  {'':52s} {'wall old':>9s} {'wall new':>9s} {'CPU old':>8s} {'CPU new':>8s} {'paired CPU':>10s}")
+        import sim_hw.plant as plant_module
+        rounds = 5 if args.full else 3
         for label, overrides in [("computed torque, no disturbance", ["controller.kind=computed_torque",
                                                                       "disturbance.enabled=false"]),
                                  ("computed torque, disturbance", ["controller.kind=computed_torque"]),
                                  ("default controller (mpc_ha_reference), disturbance", [])]:
             cfg = config.load(None, overrides)
-            speeds, cpus = [], []
-            for _ in range(3 if args.full else 2):
-                controller = build_controller(cfg)
-                wall0, cpu0 = time.perf_counter(), time.process_time()
-                cycles = len(run_controller(cfg, controller=controller).records)
-                wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-                speeds.append(cycles * cfg.loop.period / wall)
-                cpus.append(cycles * cfg.loop.period / cpu)
-            print(f"  {label:52s} {np.median(speeds):6.1f}x real time by wall clock, "
-                  f"{np.median(cpus):6.1f}x by process CPU time")
-        print("target: >= 20x real time for the computed-torque run "
+            run_controller(cfg, duration=0.1)          # warm-up: imports, design cache, first calls
+            speed: dict[str, list[tuple[float, float]]] = {"old": [], "new": []}
+            for _ in range(rounds):
+                for which in ("old", "new"):
+                    # the assembly builds sim_hw.plant.Plant: the old path swaps the reference in
+                    plant_module.Plant = ReferencePlant if which == "old" else _FAST_PLANT
+                    try:
+                        controller = build_controller(cfg)
+                        wall0, cpu0 = time.perf_counter(), time.process_time()
+                        cycles = len(run_controller(cfg, controller=controller).records)
+                        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+                    finally:
+                        plant_module.Plant = _FAST_PLANT
+                    speed[which].append((cycles * cfg.loop.period / wall, cycles * cfg.loop.period / cpu))
+            old, new = np.array(speed["old"]), np.array(speed["new"])
+            print(f"  {label:52s} {np.median(old[:, 0]):8.1f}x {np.median(new[:, 0]):8.1f}x "
+                  f"{np.median(old[:, 1]):7.1f}x {np.median(new[:, 1]):7.1f}x {np.median(new[:, 1] / old[:, 1]):10.2f}")
+        print("target: >= 30x real time for computed torque, >= 20x for the default controller "
               "(CPU-time figure: what the run costs when it is not waiting for a shared core)")
     return 0
 

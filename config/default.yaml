@@ -46,7 +46,17 @@ trajectory:                     # 'S' reference, quintic time law (spec robot.md
 
 disturbance:                    # w = [w_a (2); w_y (2)], unit stationary variance (spec robot.md §3.9, paper Fig. 7)
   enabled: true                 # apply the disturbance in simulations (false = all samples zero)
-  alpha: 0.0                    # 1, AR(1) coefficient in [0, 1); 0 = white noise
+  model: ar                     # shaping filter of the stationary part c (all normalised to the white model's power sum(sigma_w^2)):
+                                #   ar (AR(1) per channel; all alpha 0 = white), white, statespace (ss_A..ss_D),
+                                #   worst_case[:h2|hinf|ha] (worst case at level design.a of that closed loop, default ha)
+  alpha: 0.0                    # 1, model ar: AR(1) coefficient in [0, 1) of every channel not set below; 0 = white noise
+  alpha_a: []                   # 1, model ar: AR(1) coefficients of the two acceleration channels (empty = alpha)
+  alpha_y: []                   # 1, model ar: AR(1) coefficients of the two measurement channels (empty = alpha)
+  sigma_w: [1.0, 1.0, 1.0, 1.0] # 1, std of each channel (a_x, a_y, y_x, y_y) of the white model, in units of sigma_a / sigma_y
+  ss_A: []                      # 1, model statespace: A (n x n, row-major), stable
+  ss_B: []                      # 1, model statespace: B (n x 4, row-major)
+  ss_C: []                      # 1, model statespace: C (4 x n, row-major)
+  ss_D: []                      # 1, model statespace: D (4 x 4, row-major); empty = zero
   sigma_a: 0.05                 # m/s^2, std of the acceleration (force) noise per axis: f_ext = M(p) sigma_a w_a
   sigma_y: 0.0002               # m, std of the measured-position noise per axis (encoders: G(p) sigma_y w_y)
   window_start: 4.0             # s, start of the amplitude increase
@@ -85,6 +95,7 @@ controller:                     # online law (rtctrl.control); Q_* are square ro
   estimator_form: absolute      # absolute (A(x_hat), B(x_hat)) | deviation (paper eq. 1/13: x_hat = x* + dx_hat, x* under u_r)
   solver: cholesky              # cholesky (normal equations) | qr (paper eqs. 39-41, Householder QR) | reduced (exact 2-forces-per-step reduction; 5x faster at N = 40); same optimum
   torque_limit: box             # box = box-constrained first move (exact, active set) falling back to saturate | saturate = uniform scaling (keeps the direction)
+  limits: first_move            # moves the box binds: first_move = the applied move | horizon = all N moves (exact box QP by DAQP when the plan leaves the box)
   anytime: true                 # MPC kinds: apply the certified static law u = K_x x + K_r r when the solve would miss the write deadline (solver_status fallback)
   box_max_iter: 8               # iterations, active-set budget of the box-constrained solve per cycle
   tuned:                        # weights of kind mpc_tuned (found by the automatic search of rtctrl compare)
@@ -132,15 +143,21 @@ drives:                         # drive backend and CAN bus (CiA 402 cyclic sync
   enable_timeout: 1.0           # s, activate() / fault_reset() wait this long for the CiA 402 state machine
   command_timeout: 0.2          # s, the drives' own timeout: no RPDO/SYNC for this long -> each drive quick-stops itself (EMCY 0x8250); > loop.max_command_age
   liveness_cycles: 3            # SYNCs, this many SYNCs with an unchanged master cycle counter (RPDO1 byte 4, object 0x2000) -> the drive quick-stops itself (EMCY 0xFF01)
+  eds: ""                       # EDS / DCF of the drives (object dictionary; 0x1018 vendor id / product code checked per node); "" = the shipped EDS of the emulated drive
   emulate: none                 # none; inline = emulated CiA 402 drives in this process, stepped right after each SYNC; thread = same, own thread
 
 recording:                      # MCAP recording of every cycle, one file per run
   enabled: true                 # record every run (`rtctrl run --record FILE` names the file, else timestamped in folder)
-  folder: recordings            # folder of the timestamped recordings (relative = to the working directory; created)
+  folder: recordings            # folder of the timestamped recordings: absolute, or relative = inside $STATE_DIRECTORY (systemd), else $XDG_STATE_HOME/rtctrl, else ~/.local/state/rtctrl
   file_pattern: rtctrl-%Y%m%d-%H%M%S.mcap  # strftime pattern of the local start time, ends in .mcap (-1, -2 ... on collision)
   chunk_time: 0.5               # s, close the open chunk once this old (writer wall clock) or spanning this much loop time (<= 1): bounds crash loss
   chunk_size: 1048576           # B, close the open chunk once it holds this many uncompressed bytes (>= 1024)
   compression: zstd             # chunk compression: zstd | none
+  rotate_bytes: 1073741824      # B, continue in <stem>_000001.mcap ... once a file holds this much (each file complete); 0 = never, else >= 65536
+  rotate_seconds: 3600.0        # s, continue in a new file once a file spans this much loop time; 0 = never, else >= 1
+  keep_files: 0                 # retention: at most this many recordings in folder, oldest deleted first (never the one being written); 0 = no limit
+  keep_bytes: 10737418240       # B, retention: oldest recordings deleted until the finished ones total at most this; 0 = no limit
+  scene_rate: 25.0              # Hz, Foxglove robot scene /rtctrl/scene + tool frame /rtctrl/tf in the recording (0 = none, <= 200)
 
 telemetry:                      # zenoh keys rtctrl/<name>/{telemetry,status,events,alive,stats,config,cmd/<verb>}
   enabled: true                 # run the zenoh publisher in the sidecar (the recorder runs regardless)
@@ -160,3 +177,10 @@ telemetry:                      # zenoh keys rtctrl/<name>/{telemetry,status,eve
   commands: false               # serve the command plane .../cmd/<verb> (restrict senders with zenoh ACL: config/zenoh-acl.json5)
   command_verbs: [enable, disable, stop, start_trajectory, fault_reset]  # verbs accepted when commands are on
   command_timeout: 1.0          # s, a command the loop has not taken by then expires: not carried out, error reply (> 0, <= 30)
+
+foxglove:                       # live Foxglove WebSocket server in the sidecar (the Foxglove app: open ws://127.0.0.1:8765)
+  enabled: false                # serve the robot scene, cycle records, status and events live (same topics as the MCAP)
+  host: 127.0.0.1               # IP address to bind: 127.0.0.1 / ::1 = this machine only; 0.0.0.0 = the network (no authentication)
+  port: 8765                    # TCP port (1..65535; Foxglove's default 8765)
+  scene_rate: 25.0              # Hz, rate of the live robot scene /rtctrl/scene and tool frame /rtctrl/tf (> 0, <= 200)
+  cycle_rate: 50.0              # Hz, rate of the live cycle records /rtctrl/cycle (> 0, <= 1000; the recording keeps every cycle)

@@ -13,11 +13,14 @@ The drives protect themselves: the master configures on each one the RPDO1
 deadline monitoring (``command_timeout``, CiA 301 event timer 0x1400 sub 5),
 the master liveness limit (``liveness_cycles``, 0x2001) and the abort
 connection option 0x6007 = quick stop (see :mod:`drivers.canopen402.objects`).
+``eds`` names the drives' EDS / DCF (default: the shipped one of the emulated drive),
+whose identity the master checks on every node.
 :func:`check_timeouts` is the cross-section rule (control period, loop command age).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from drivers.registry import BACKENDS
 from rtctrl.errors import ConfigError
@@ -71,6 +74,10 @@ class DrivesConfig:
                                    "consecutive SYNCs with an unchanged master cycle counter (RPDO1 byte 4, "
                                    "object 0x2000) quick-stops by itself and sends EMCY 0xFF01 (a SYNC producer "
                                    "running on while the control loop is stuck); written to 0x2001", ge=1, le=255)
+    eds: str = setting("", doc="EDS or DCF file of the drives (CiA 306) that the canopen402 master reads the object "
+                       "dictionary from; at configure it checks each node's identity 0x1018 (vendor id, product "
+                       "code) against it. Empty = the shipped EDS of the emulated drive "
+                       "(drivers/canopen402/rtctrl-drive.eds)")
     emulate: str = setting("none", doc="start emulated CiA 402 drives on the same channel in this process: none; "
                            "inline = stepped by the master right after its SYNC (deterministic, one thread); "
                            "thread = served by their own thread", choices=("none", "inline", "thread"))
@@ -85,6 +92,8 @@ class DrivesConfig:
                               f" got {self.heartbeat_consumer:g}")
         if self.emulate != "none" and self.backend != "canopen402":
             raise ConfigError("emulate", f"needs backend canopen402, got backend {self.backend}")
+        if self.eds.strip() and not Path(self.eds).expanduser().is_file():
+            raise ConfigError("eds", f"no EDS / DCF file {self.eds}")
         if round(self.command_timeout * 1000) < 1:
             raise ConfigError("command_timeout", f"is written in whole ms (0x1400 sub 5): must be >= 0.001 s, "
                               f"got {self.command_timeout:g}")

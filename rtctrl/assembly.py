@@ -27,7 +27,7 @@ import numpy as np
 from drivers import open_drives as open_backend
 from drivers.base import DriveSet, DriveWiring
 from rtctrl.control.factory import Gains, gains_from_design, make_controller
-from rtctrl.control.settings import KINDS
+from rtctrl.control.settings import KINDS, ControllerConfig
 from rtctrl.loop.clock import SimulatedClock
 from rtctrl.loop.runner import CommandPlane, RunResult, StopRequest, run as run_loop
 from rtctrl.loop.sinks import ArraySink
@@ -38,6 +38,7 @@ from rtctrl.protocols import Clock, CommandSource, Controller, RecordSink
 if TYPE_CHECKING:
     from rtctrl.aniso.robot_design import RobotDesigns
     from rtctrl.config import Config
+    from rtctrl.model.disturbance import DisturbanceGenerator, ShapingFilter
     from sim_hw.plant import Plant
 
 #: Disturbance samples prepared beyond the run (activation, overruns).
@@ -79,11 +80,10 @@ class Assembly:
         """The simulated robot: the model with the ``plant`` mismatch, the disturbance when
         enabled (samples prepared for the whole run: RT-safe sampling), at rest at the
         trajectory's start."""
-        from rtctrl.model.disturbance import DisturbanceGenerator
         from sim_hw.plant import Plant
 
         cfg = self.cfg
-        gen = DisturbanceGenerator(cfg.disturbance, self.period) if cfg.disturbance.enabled else None
+        gen = disturbance_generator(cfg, self.period) if cfg.disturbance.enabled else None
         if gen is not None:
             gen.prepare(int(math.ceil(self.length / self.period)) + _MARGIN_STEPS)
         plant = Plant(self.robot, cfg.plant, self.period, gen)
@@ -121,11 +121,13 @@ class Assembly:
         return KINDS[self.cfg.controller.kind].design
 
     def design(self, progress: Callable[[str], None] | None = None, *, force: bool = False) -> RobotDesigns | None:
-        """The robot designs of the configuration (from the design cache, else solved and
-        stored), or None when ``controller.kind`` needs none."""
+        """The robot designs ``controller`` uses (:func:`design_needs`; from the design cache,
+        else solved and stored), or None when ``controller.kind`` needs none. A design the
+        controller does not use is not solved, so it cannot stop the run."""
         if not self.needs_design():
             return None
-        return load_design(self.cfg, progress, force=force, robot=self.robot)
+        return load_design(self.cfg, progress, force=force, robot=self.robot,
+                           needed=design_needs(self.cfg.controller))
 
     def controller(self, design: RobotDesigns | None = None, *, gains: Gains | None = None) -> Controller:
         """The controller of ``controller.kind``, its gains from ``gains`` or else from
@@ -157,13 +159,73 @@ class Assembly:
 
 
 def load_design(cfg: Config, progress: Callable[[str], None] | None = None, *, force: bool = False,
-                robot: Robot | None = None) -> RobotDesigns:
-    """The robot designs of ``cfg`` (design cache, else solved and stored); see
-    :func:`rtctrl.aniso.robot_design.load_or_design`. Not RT (may solve SDPs)."""
+                robot: Robot | None = None, needed: Iterable[tuple[str, str]] | None = None) -> RobotDesigns:
+    """The robot designs ``needed`` ((kind, problem) pairs, None = all) of ``cfg`` (design
+    cache, else solved and stored); see :func:`rtctrl.aniso.robot_design.load_or_design`.
+    Not RT (may solve SDPs)."""
     from rtctrl.aniso.robot_design import load_or_design, robot_plant
 
     plant = robot_plant(robot or Robot(cfg.robot), float(cfg.loop.period), cfg.design, cfg.disturbance)
-    return load_or_design(cfg.design, plant, progress, force=force)
+    return load_or_design(cfg.design, plant, progress, force=force, needed=needed)
+
+
+def design_needs(settings: ControllerConfig) -> frozenset[tuple[str, str]]:
+    """The (kind, problem) designs the controller of ``settings`` reads (what
+    :func:`rtctrl.control.factory.gains_from_design` picks): the reference law of its kind
+    (``ha`` / ``h2`` / ``hinf``) or of ``ha_design`` (MPC kinds: K_x, K_r and the anytime
+    fallback), that design's filter when ``estimator = design`` (else the Kalman filter,
+    always computed), and its output feedback for ``mpc_ha_attenuation``. Empty for a
+    kind without a design."""
+    kind = KINDS[settings.kind]
+    if not kind.design:
+        return frozenset()
+    law = settings.kind if kind.family == "reference_law" else settings.ha_design
+    need = {(law, "reference")}
+    if settings.estimator == "design":
+        need.add((law, "filter"))
+    if kind.family == "attenuation":
+        need.add((law, "output_feedback"))
+    return frozenset(need)
+
+
+#: Raw worst-case filters already computed in this process: (design key, kind, a) -> filter.
+_WORST_CASE: dict[tuple[str, str, float], ShapingFilter] = {}
+
+
+def disturbance_filter(cfg: Config, design: RobotDesigns | None = None) -> ShapingFilter:
+    """The normalised shaping filter of ``cfg.disturbance`` (see
+    :func:`rtctrl.model.disturbance.shaping_filter`).
+
+    ``worst_case[:KIND]``: the worst-case filter (:func:`rtctrl.aniso.norms.worst_case_filter`)
+    at level ``design.a`` of the closed loop w -> z of the KIND output-feedback design
+    (``design``, loaded when None), computed once per process. Not RT.
+    """
+    from rtctrl.model.disturbance import ShapingFilter, shaping_filter
+
+    d = cfg.disturbance
+    if d.base_model != "worst_case":
+        return shaping_filter(d)
+    from rtctrl.aniso.norms import worst_case_filter
+    from rtctrl.aniso.synthesis import output_feedback_closed_loop
+
+    dz = load_design(cfg) if design is None else design
+    key = (dz.key, d.worst_case_kind, float(cfg.design.a))
+    if key not in _WORST_CASE:
+        of = dz.output_feedback[d.worst_case_kind]
+        G, _ = worst_case_filter(output_feedback_closed_loop(dz.plant, of.A_c, of.B_c, of.C_c, of.D_c),
+                                 float(cfg.design.a))
+        _WORST_CASE[key] = ShapingFilter(*G.arrays())
+    return shaping_filter(d, _WORST_CASE[key])
+
+
+def disturbance_generator(cfg: Config, period: float, design: RobotDesigns | None = None) -> DisturbanceGenerator:
+    """The disturbance generator of ``cfg.disturbance`` at ``period`` s (worst case: its filter
+    from :func:`disturbance_filter`, ``design`` loaded when None). Not RT."""
+    from rtctrl.model.disturbance import DisturbanceGenerator
+
+    d = cfg.disturbance
+    shaping = disturbance_filter(cfg, design) if d.enabled and d.base_model == "worst_case" else None
+    return DisturbanceGenerator(d, period, shaping=shaping)
 
 
 def build_plant(cfg: Config, duration: float | None = None) -> Plant:

@@ -4,8 +4,9 @@ Used by the loop (the write's reserve before the deadline) and by the anytime MP
 its solve still fits before the deadline). The estimate is mean + ``K`` mean absolute
 deviations, both exponentially weighted (weight ``ALPHA`` on the newest sample): it
 follows a loaded machine within tens of cycles and forgets one slow sample as fast.
-``K`` = 1 (about the 80th percentile): a fallback costs tracking (the static law lags),
-a miss costs one skipped period, so the fallback is kept for solves that would clearly miss.
+``K`` = 1 (about the 80th percentile): a fallback costs some tracking (the last plan is
+followed without re-planning), a miss costs one skipped period, so the fallback is kept for
+solves that would clearly miss.
 """
 from __future__ import annotations
 

@@ -18,6 +18,7 @@ import importlib
 import sys
 from typing import Sequence
 
+from rtctrl import __version__
 from rtctrl.errors import ConfigError, RtctrlError
 
 #: name -> one-line help. The module is rtctrl.commands.<name>.
@@ -26,11 +27,13 @@ COMMANDS: dict[str, str] = {
     "simulate": "offline simulation of the configured controller on the nonlinear plant",
     "design": "compute (or load from cache) the H2 / H-inf / H_a designs",
     "compare": "run every controller on the same plant and disturbance; table and figures",
+    "study": "kinds x disturbance models x paired seeds with confidence intervals, on Dask; cached",
     "monitor": "live terminal view of a running daemon over zenoh",
     "stats": "deadline statistics and tracking metrics of an MCAP recording",
     "plot": "draw the time histories of an MCAP recording as PNG",
     "recover": "turn a truncated MCAP recording into a valid file",
     "emulate": "run emulated CiA 402 drives and the plant in their own process on a python-can channel",
+    "config": "list, print or copy the shipped configurations (config show NAME, config init DIR)",
 }
 
 
@@ -39,12 +42,14 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
         prog="rtctrl",
         description="Real-time MPC + anisotropic (H_a) control of a 4-drive planar parallel robot.",
     )
+    parser.add_argument("--version", action="version", version=f"rtctrl {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     subparsers = {}
     for name, help_text in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        p.add_argument("--config", "-c", metavar="PATH", default=None,
-                       help="YAML configuration (default: built-in defaults = config/default.yaml)")
+        p.add_argument("--config", "-c", metavar="PATH|NAME", default=None,
+                       help="YAML configuration file, or the name of a shipped one (default, hil-virtual, "
+                            "hil-udp, socketcan: rtctrl config list); default: the built-in defaults")
         p.add_argument("--set", dest="overrides", metavar="KEY.PATH=VALUE", action="append",
                        default=[], help="override one configuration key (repeatable)")
         p.set_defaults(_command=name)

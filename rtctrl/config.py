@@ -39,7 +39,7 @@ from rtctrl.loop.settings import LoopConfig  # noqa: E402
 from rtctrl.model.params import RobotParams  # noqa: E402
 from rtctrl.model.settings import DisturbanceConfig, TrajectoryConfig  # noqa: E402
 from rtctrl.recording.settings import RecordingConfig  # noqa: E402
-from rtctrl.telemetry.settings import TelemetryConfig  # noqa: E402
+from rtctrl.telemetry.settings import FoxgloveConfig, TelemetryConfig  # noqa: E402
 from sim_hw.settings import PlantConfig  # noqa: E402
 
 
@@ -57,6 +57,7 @@ class Config:
     drives: DrivesConfig = field(default_factory=DrivesConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+    foxglove: FoxgloveConfig = field(default_factory=FoxgloveConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain nested dict (tuples as lists), e.g. for metadata records."""
@@ -168,22 +169,56 @@ def default() -> Config:
     return cfg
 
 
+#: The configurations shipped with the package (``default.yaml``, ``hil-virtual.yaml``, the zenoh
+#: JSON5 files ...): the repository's ``config/`` folder, which the wheel carries as the package data
+#: ``rtctrl/configs`` (in a checkout ``rtctrl/configs`` is a symlink to ``../config``).
+SHIPPED = Path(__file__).resolve().parent / "configs"
+
+#: Keys holding a file path: a relative one in a configuration file is relative to that file's
+#: folder (so a shipped config loaded by name, or a copy made by ``rtctrl config init``, finds the
+#: files beside it); in a ``--set`` override it is relative to the working directory.
+FILE_KEYS = ("telemetry.zenoh_config", "drives.eds")
+
+
+def shipped_names() -> list[str]:
+    """The names of the shipped configurations: the stems of the shipped ``*.yaml`` files."""
+    return sorted(p.stem for p in SHIPPED.glob("*.yaml"))
+
+
+def resolve(name_or_path: str | Path) -> Path:
+    """The configuration file ``name_or_path`` names: an existing file, or anything that looks
+    like a path (a folder part or a suffix), as it is; else the shipped ``<name>.yaml``
+    (``default``, ``hil-virtual``, ``hil-udp``, ``socketcan``). Raises :class:`ConfigError` for a
+    bare name that is neither a file nor shipped."""
+    p = Path(name_or_path)
+    if p.is_file() or p.suffix or len(p.parts) != 1:
+        return p
+    shipped = SHIPPED / f"{p.name}.yaml"
+    if shipped.is_file():
+        return shipped
+    raise ConfigError("", f"no config file {p} and no shipped config of that name "
+                          f"(shipped: {', '.join(shipped_names())})")
+
+
 def load(path: str | Path | None, overrides: Iterable[str] = ()) -> Config:
     """Load and validate a YAML file, then apply ``key.path=value`` overrides.
 
-    ``path`` None means the built-in defaults. Override values are parsed as
+    ``path`` None means the built-in defaults; a path, or the name of a shipped configuration
+    (:func:`resolve`). Relative paths of :data:`FILE_KEYS` in the file are taken relative to the
+    file's folder. Override values are parsed as
     YAML scalars/lists (``--set loop.period=0.001``, ``--set drives.backend=sim``).
     Raises :class:`ConfigError` naming the offending key.
     """
     data: dict[str, Any] = {}
     if path is not None:
-        p = Path(path)
+        p = resolve(path)
         loaded = parse_yaml(read_text(p), str(p))
         if loaded is None:
             loaded = {}
         if not isinstance(loaded, dict):
             raise ConfigError("", f"{p}: top level must be a mapping of sections")
         data = loaded
+        _relative_to(data, p.parent)
     for item in overrides:
         _apply_override(data, item)
     cfg = _build(Config, data, "")
@@ -211,6 +246,18 @@ def with_value(cfg: Config, key: str, value: Any, label: str = "") -> Config:
             raise ConfigError(label, exc.reason) from None
         raise
     return new
+
+
+def _relative_to(data: dict[str, Any], folder: Path) -> None:
+    """Join the relative paths of :data:`FILE_KEYS` in ``data`` (a file's sections) to ``folder``."""
+    for key in FILE_KEYS:
+        section, leaf = key.split(".")
+        node = data.get(section)
+        if not isinstance(node, dict):
+            continue
+        value = node.get(leaf)
+        if isinstance(value, str) and value.strip() and not Path(value).expanduser().is_absolute():
+            node[leaf] = str(folder / value)
 
 
 def _apply_override(data: dict[str, Any], item: str) -> None:

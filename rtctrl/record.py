@@ -81,7 +81,7 @@ class SolverStatus(IntEnum):
     INACCURATE = 2    # solved, accuracy below the request (result still used)
     MAX_ITER = 3      # iteration limit reached (result used, flagged)
     INFEASIBLE = 4    # no feasible point; fallback command used
-    FALLBACK = 5      # solve skipped (no time left) or failed; the certified static H_a law ran
+    FALLBACK = 5      # solve skipped (no time left) or failed; the last plan + K_x feedback (or the static H_a law) ran
     ERROR = 6         # the solver raised; fallback command used
     SATURATED = 7     # the move was scaled down into the torque box (saturate, or the box solve's budget ran out)
 

@@ -6,7 +6,8 @@ python-can channel (``interface="virtual"`` for tests and HIL)::
     plant = Plant(robot, plant_cfg, Ts, None, seed)
     with Emulated402Drives(plant, channel="hil0") as emu:   # boots the nodes
         emu.start()          # serve from a background thread ...
-        ...                  # ... or call emu.poll() after every SYNC (inline, one thread)
+        ...                  # ... or call emu.poll() after every SYNC (inline, one thread),
+                             # or emu.serve(stop_event) in the calling thread (rtctrl emulate)
 
 Each device has the object dictionary of :mod:`drivers.canopen402.objects`
 (SDO server and data store of ``canopen.LocalNode``), NMT slave (start, stop,
@@ -65,7 +66,15 @@ cleared (EMCY error reset) by the next shutdown command (transition 2).
 
 Where the timers are checked: the serving thread (:meth:`Emulated402Drives.start`)
 wakes at the next deadline by itself, so a drive reacts within a fraction of a
-millisecond of its timeout whatever the master does. Inline emulation
+millisecond of its timeout whatever the master does. The deadlines run from the
+moment an RPDO1 / SYNC reached the drive, not from when the Python thread got round
+to it: on the interfaces whose receive timestamps are on the wall clock
+(:data:`WALL_CLOCK_STAMPS`; the kernel's for socketcan and udp_multicast) and with
+the real clock, a frame's arrival on the own clock is ``clock() - (time.time() -
+msg.timestamp)``, as a real drive stamps a frame in its receive interrupt. (Measured
+before: the thread handled the last frames 0.2-1.5 ms after they arrived - a burst of
+RPDOs and their own looped-back TPDOs queued behind one another, garbage collections of
+the older generations of 1-30 ms - and the reaction came that much after the timeout.) Inline emulation
 (:meth:`~Emulated402Drives.poll`) checks them only when the master polls - right
 after its own SYNC - so a stalled inline master also stalls its drives'
 supervision: the RPDO timeout can fire only in thread mode or in a process of
@@ -105,7 +114,14 @@ _TWO_PI = 2.0 * math.pi
 _ERR_REG_PDO_LENGTH = pr.ERR_REG_GENERIC | pr.ERR_REG_COMMUNICATION
 _ERR_REG_SUPERVISION = pr.ERR_REG_GENERIC | pr.ERR_REG_COMMUNICATION
 _TICK = 0.01                          # s: longest wait of the serving thread between two timer checks
+_IDLE_GAP = 0.001                     # s: serve() calls its idle hook only when no timer is due sooner
 _INTERNAL_CYCLE = 0.001               # s: internal cycle of a drive without cycle period 0x1006
+_MAX_FRAME_AGE = 0.05                 # s: an older receive timestamp (or one in the future) is taken for a
+#                                       wall-clock step, not a queued frame (measured queueing: < 10 ms): the
+#                                       frame counts as arriving now, so a step cannot fire a deadline early
+#: python-can interfaces whose ``Message.timestamp`` of a received frame is on the wall clock (time.time()):
+#: socketcan and udp_multicast take the kernel's receive timestamp, virtual the sender's time.time().
+WALL_CLOCK_STAMPS = frozenset({"socketcan", "udp_multicast", "virtual"})
 #: the error codes of the self-protection reactions
 _SUPERVISION_CODES = (pr.EMCY_RPDO_TIMEOUT, pr.EMCY_COMMUNICATION, pr.EMCY_LIVENESS)
 
@@ -166,6 +182,7 @@ class EmulatedDrive:
 
     def __init__(self, owner: "Emulated402Drives", node_id: int, index: int, od_kwargs: dict) -> None:
         self.node_id = node_id
+        self.serial = node_id                 # serial number 0x1018 sub 4
         self.index = index
         self._owner = owner
         self._od_kwargs = od_kwargs
@@ -181,7 +198,7 @@ class EmulatedDrive:
     # ------------------------------------------------------------------ OD / reset
     def reset_application(self) -> None:
         """Power-on / NMT reset node: a fresh object dictionary, 402 state SWITCH ON DISABLED."""
-        self.local = LocalNode(self.node_id, ob.build_od(self.node_id, **self._od_kwargs))
+        self.local = LocalNode(self.node_id, ob.build_od(self.node_id, serial=self.serial, **self._od_kwargs))
         # _Tx provides the part of canopen.Network that LocalNode uses (send_message, send_periodic, subscribe)
         self.local.associate_network(cast(Network, _Tx(self._owner, self.node_id)))
         self.local.add_read_callback(self._on_read)
@@ -473,15 +490,20 @@ class Emulated402Drives:
     simulated clock). ``sync_time`` (s) is the CPU time of the last SYNC handling (plant step
     included). ``reactions`` holds the latest self-protection reactions as
     ``(t, node id, EMCY code, text)`` (appended by the serving thread; a bounded deque),
-    ``reaction_count`` counts them all.
+    ``reaction_count`` counts them all. ``vendor_id`` / ``product_code``: the identity 0x1018 of every
+    node (serial number = node id).
     """
 
     def __init__(self, plant: Any, *, channel: str, interface: str = "virtual", bitrate: int | None = None,
                  node_ids: Iterable[int] = (1, 2, 3, 4), rated_torque: float = 0.25,
                  counts_per_rev: int = 1_048_576, heartbeat: float = 0.1, max_torque: float = 1.0,
                  faults: FaultInjector | None = None, clock: Callable[[], float] = time.monotonic,
-                 bus: can.BusABC | None = None) -> None:
+                 bus: can.BusABC | None = None, vendor_id: int = ob.VENDOR_ID,
+                 product_code: int = ob.PRODUCT_CODE) -> None:
         self.plant = plant
+        #: deadlines from the frames' receive timestamps (module docstring): the real clock and a bus
+        #: opened here on an interface of WALL_CLOCK_STAMPS
+        self.rx_timestamps = clock is time.monotonic and bus is None and interface in WALL_CLOCK_STAMPS
         self.faults = faults
         self._clock = clock
         if bus is None:
@@ -490,7 +512,8 @@ class Emulated402Drives:
                    else can.Bus(interface=interface, channel=channel, bitrate=bitrate, **options))
         self.bus = bus
         od_kwargs = dict(rated_torque=rated_torque, counts_per_rev=counts_per_rev, heartbeat=heartbeat,
-                         max_torque_permille=min(65535, round(max_torque / rated_torque * 1000)))
+                         max_torque_permille=min(65535, round(max_torque / rated_torque * 1000)),
+                         vendor_id=vendor_id, product_code=product_code)
         self._rx: dict[int, tuple[EmulatedDrive, _Pdo]] = {}
         self._sync_cob = pr.COB_SYNC
         self.nodes: list[EmulatedDrive] = []
@@ -512,26 +535,23 @@ class Emulated402Drives:
 
     # ------------------------------------------------------------------ serving
     def start(self, priority: int = 0) -> None:
-        """Serve the bus from a background thread until :meth:`stop`.
+        """Serve the bus from a background thread until :meth:`stop` (:meth:`serve` in that thread).
 
-        ``priority`` 1..99 runs that thread SCHED_FIFO (as a drive's firmware is hard real-time: its
-        timers fire on time on a loaded host too); :class:`DriveError` when not permitted (needs
-        root, CAP_SYS_NICE or RLIMIT_RTPRIO). 0 = the caller's policy."""
+        ``priority`` 1..99 runs that thread SCHED_FIFO (:func:`set_realtime`); :class:`DriveError`
+        when not permitted. 0 = the caller's policy."""
         if self._thread is not None:
             return
-        if not 0 <= priority <= 99:
-            raise DriveError(f"SCHED_FIFO priority must be 1..99 (0 = off), got {priority}")
+        check_priority(priority)
         self._stop.clear()
         ready = threading.Event()
-        failed: list[BaseException] = []
-        self._thread = threading.Thread(target=self._serve, args=(priority, ready, failed), name="emulated402",
-                                        daemon=True)
+        failed: list[DriveError] = []
+        self._thread = threading.Thread(target=self._serve_thread, args=(priority, ready, failed),
+                                        name="emulated402", daemon=True)
         self._thread.start()
         ready.wait()
         if failed:
             self.stop()
-            raise DriveError(f"cannot serve the emulated drives with SCHED_FIFO priority {priority}: {failed[0]} "
-                             "(needs root, CAP_SYS_NICE or RLIMIT_RTPRIO)")
+            raise failed[0]
 
     @property
     def serving(self) -> bool:
@@ -577,19 +597,30 @@ class Emulated402Drives:
                 due = t
         return due
 
-    def _serve(self, priority: int, ready: threading.Event, failed: list[BaseException]) -> None:
-        if priority:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))   # this thread only
-            except (AttributeError, OSError) as exc:
-                failed.append(exc)
-                ready.set()
-                return
+    def _serve_thread(self, priority: int, ready: threading.Event, failed: list[DriveError]) -> None:
+        try:
+            set_realtime(priority)
+        except DriveError as exc:
+            failed.append(exc)
+            ready.set()
+            return
         ready.set()
-        recv, clock, stop = self.bus.recv, self._clock, self._stop
+        self.serve(self._stop)
+
+    def serve(self, stop: threading.Event, idle: Callable[[], None] | None = None) -> None:
+        """Serve the bus in the calling thread until ``stop`` is set: each frame as it comes, the timers
+        at their deadlines (waking by itself at the next one). :meth:`start` runs it in a thread of its
+        own; ``rtctrl emulate`` in its main thread, then the only thread of the process (no other
+        thread contends for the GIL when a deadline is due). ``idle`` is called whenever the next timer
+        is at least 1 ms away: the place for the caller's I/O (printing), clear of the deadlines."""
+        recv, clock = self.bus.recv, self._clock
         while not stop.is_set():
             now = clock()
-            msg = recv(min(_TICK, max(0.0, self.next_due(now) - now)))     # wake at the next deadline
+            due = self.next_due(now)
+            if idle is not None and due - now >= _IDLE_GAP:
+                idle()
+                now = clock()
+            msg = recv(min(_TICK, max(0.0, due - now)))     # wake at the next deadline
             if msg is not None:
                 self.handle(msg)
             self.supervise(clock())
@@ -626,13 +657,13 @@ class Emulated402Drives:
                 return
             pdo.latched = bytes(msg.data)
             if pdo is node.rpdo[0]:                 # arms / feeds the RPDO1 deadline monitoring
-                now = self._clock()
+                now = self._arrival(msg)
                 if node.t_rpdo is None:
                     node.t_sync = now               # from here a SYNC must apply the RPDOs
                     node.rearmed()
                 node.t_rpdo = now
         elif cid == self._sync_cob:
-            self.on_sync()
+            self.on_sync(self._arrival(msg))
         elif cid == pr.COB_NMT:
             self._nmt(msg.data[0], msg.data[1] if len(msg.data) > 1 else pr.NMT_ALL_NODES)
             self._heartbeats(self._clock())
@@ -642,6 +673,16 @@ class Emulated402Drives:
                 server.local.sdo.on_request(cid, msg.data, msg.timestamp)
                 if server.pdo_dirty:
                     server.reload()
+
+    def _arrival(self, msg: can.Message) -> float:
+        """Own-clock time at which ``msg`` reached the drives (see the module docstring: its receive
+        timestamp when :attr:`rx_timestamps`, else now)."""
+        now = self._clock()
+        if self.rx_timestamps:
+            age = time.time() - msg.timestamp
+            if 0.0 <= age < _MAX_FRAME_AGE:
+                return now - age
+        return now
 
     def _index_cob_ids(self) -> None:
         self._rx = {p.cob_id: (d, p) for d in self.nodes for p in d.rpdo if p.enabled}
@@ -680,10 +721,12 @@ class Emulated402Drives:
                 d.hb_msg.data[0] = d.nmt
                 self._send_msg(d.node_id, d.hb_msg)
 
-    def on_sync(self) -> None:
-        """One SYNC: latch RPDOs, 402 transitions, one plant step, TPDOs (see the module timing)."""
+    def on_sync(self, now: float | None = None) -> None:
+        """One SYNC (arrived at ``now`` on the own clock; default: now): latch RPDOs, 402 transitions,
+        one plant step, TPDOs (see the module timing)."""
         t0 = time.perf_counter()
-        now = self._clock()
+        if now is None:
+            now = self._clock()
         faults = self.faults if self.faults is not None and not self.faults.idle else None
         u = self._u
         for d in self.nodes:
@@ -737,6 +780,26 @@ class Emulated402Drives:
             faults.end_sync()
         self.sync_count += 1
         self.sync_time = time.perf_counter() - t0
+
+
+def check_priority(priority: int) -> None:
+    """:class:`DriveError` unless ``priority`` is 0 (off) or a SCHED_FIFO priority 1..99."""
+    if not 0 <= priority <= 99:
+        raise DriveError(f"SCHED_FIFO priority must be 1..99 (0 = off), got {priority}")
+
+
+def set_realtime(priority: int) -> None:
+    """Run the calling thread SCHED_FIFO at ``priority`` 1..99 (0: leave its policy), as a drive's firmware
+    is hard real-time: its timers fire on time on a loaded host too. :class:`DriveError` when not
+    permitted (needs root, CAP_SYS_NICE or RLIMIT_RTPRIO)."""
+    check_priority(priority)
+    if not priority:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))   # this thread only
+    except (AttributeError, OSError) as exc:
+        raise DriveError(f"cannot serve the emulated drives with SCHED_FIFO priority {priority}: {exc} "
+                         "(needs root, CAP_SYS_NICE or RLIMIT_RTPRIO)") from None
 
 
 def from_config(drives_cfg: DrivesConfig, plant: Any, *, max_torque: float, faults: FaultInjector | None = None,

@@ -54,6 +54,8 @@ class Plant:
         self.u_limit = float(self.cfg.torque_limit if self.cfg.torque_limit is not None else robot.params.u_max)
         counts = self.cfg.encoder_counts
         self._quantum = 2.0 * math.pi / counts if counts > 0 else 0.0
+        self._theta, self._G = np.empty(4), np.empty((4, 2))   # sensor geometry of step _legs_k
+        self._legs_k = -1
         self.reset(np.zeros(2))
 
     # ------------------------------------------------------------------ lifecycle
@@ -84,36 +86,40 @@ class Plant:
 
         ``terms``: the true robot's :meth:`~rtctrl.model.dynamics.Dynamics.terms` at the current state, if known.
         """
-        d = self.disturbance
-        if d is None:
+        if self.disturbance is None:
             return 0.0, 0.0
-        w = d.sample(self.k)
-        sa = d.cfg.sigma_a
         if terms is None:
             terms = self.true.terms(*self._x)
         mxx, mxy, myy = terms[:3]
-        ax, ay = sa * float(w[0]), sa * float(w[1])
+        ax, ay = self._accel_disturbance()
         return mxx * ax + mxy * ay, mxy * ax + myy * ay
 
     def step(self, u: np.ndarray) -> None:
-        """Advance one period under the (saturated) torque u (4,) N m held constant."""
+        """Advance one period under the (saturated) torque u (4,) N m held constant.
+
+        Each RK4 stage is one fused :meth:`~rtctrl.model.dynamics.Dynamics.stage` (the first
+        also forms f_ext = M(p_k) sigma_a w_a, :meth:`external_force`); bitwise the arithmetic
+        of the plant it replaced (``tests/plant_reference.py``, tested), at about 0.8 of its CPU
+        time (benchmarks/bench_model.py).
+        """
         lim = self.u_limit
-        ut = tuple(min(max(float(ui), -lim), lim) for ui in u)
+        u0, u1, u2, u3 = ut = tuple(min(max(float(ui), -lim), lim) for ui in u)
         self.applied_torque[:] = ut
         px, py, vx, vy = self._x
-        first = self.true.terms(px, py, vx, vy)          # shared by f_ext and the first RK4 stage
-        fx, fy = self.external_force(first)
-        acc = self.true.acceleration
+        sx, sy = self._accel_disturbance()
+        stage = self.true.stage
         n = self.cfg.substeps
         h = self.Ts / n
+        a1x, a1y, fx, fy = stage(px, py, vx, vy, u0, u1, u2, u3, 0.0, 0.0, sx, sy)
         for i in range(n):
-            a1x, a1y = acc(px, py, vx, vy, ut, fx, fy, first if i == 0 else None)
+            if i:
+                a1x, a1y = stage(px, py, vx, vy, u0, u1, u2, u3, fx, fy)[:2]
             p2x, p2y, v2x, v2y = px + 0.5 * h * vx, py + 0.5 * h * vy, vx + 0.5 * h * a1x, vy + 0.5 * h * a1y
-            a2x, a2y = acc(p2x, p2y, v2x, v2y, ut, fx, fy)
+            a2x, a2y = stage(p2x, p2y, v2x, v2y, u0, u1, u2, u3, fx, fy)[:2]
             p3x, p3y, v3x, v3y = px + 0.5 * h * v2x, py + 0.5 * h * v2y, vx + 0.5 * h * a2x, vy + 0.5 * h * a2y
-            a3x, a3y = acc(p3x, p3y, v3x, v3y, ut, fx, fy)
+            a3x, a3y = stage(p3x, p3y, v3x, v3y, u0, u1, u2, u3, fx, fy)[:2]
             p4x, p4y, v4x, v4y = px + h * v3x, py + h * v3y, vx + h * a3x, vy + h * a3y
-            a4x, a4y = acc(p4x, p4y, v4x, v4y, ut, fx, fy)
+            a4x, a4y = stage(p4x, p4y, v4x, v4y, u0, u1, u2, u3, fx, fy)[:2]
             px += h / 6.0 * (vx + 2.0 * v2x + 2.0 * v3x + v4x)
             py += h / 6.0 * (vy + 2.0 * v2y + 2.0 * v3y + v4y)
             vx += h / 6.0 * (a1x + 2.0 * a2x + 2.0 * a3x + a4x)
@@ -122,20 +128,39 @@ class Plant:
         self.k += 1
         self._draw_noise()
 
+    def _accel_disturbance(self) -> tuple[float, float]:
+        """sigma_a w_a(k) (m/s^2) of the current period ((0, 0) without a disturbance)."""
+        d = self.disturbance
+        if d is None:
+            return 0.0, 0.0
+        w = d.sample(self.k)
+        sa = d.cfg.sigma_a
+        return sa * float(w[0]), sa * float(w[1])
+
     # ------------------------------------------------------------------ sensors
     def _draw_noise(self) -> None:
         """Independent encoder noise of the current step (drawn every step, so reads are repeatable)."""
         s = self.cfg.encoder_noise
         self._enc_noise = s * self._rng.standard_normal(4) if s > 0 else None
+        self._legs_k = -1                                      # the sensor geometry is of the previous step
+
+    def _geometry(self) -> tuple[np.ndarray, np.ndarray]:
+        """(theta (4,), G (4, 2)) of the true robot at the current step: one scalar leg evaluation
+        per step, shared by every sensor read of that step (same values as ``ik`` / ``drive_jacobian``)."""
+        if self._legs_k != self.k:
+            self.true.sensors_into(self._x[0], self._x[1], self._theta, self._G)
+            self._legs_k = self.k
+        return self._theta, self._G
 
     def encoder_angles(self) -> np.ndarray:
         """Measured drive angles theta (4,) rad at the current step (noise + quantisation)."""
-        p = np.array(self._x[:2])
-        theta = self.true.ik(p)
+        theta, G = self._geometry()
         d = self.disturbance
         if d is not None:
             w = d.sample(self.k)
-            theta = theta + self.true.drive_jacobian(p) @ (d.cfg.sigma_y * w[2:4])
+            theta = theta + G @ (d.cfg.sigma_y * w[2:4])
+        else:
+            theta = theta.copy()
         if self._enc_noise is not None:
             theta = theta + self._enc_noise
         if self._quantum > 0.0:
@@ -144,4 +169,4 @@ class Plant:
 
     def drive_velocities(self) -> np.ndarray:
         """True drive velocities theta_dot = G(p) v (4,) rad/s."""
-        return self.true.drive_jacobian(np.array(self._x[:2])) @ np.array(self._x[2:])
+        return self._geometry()[1] @ np.array(self._x[2:])

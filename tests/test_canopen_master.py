@@ -634,3 +634,41 @@ def test_drive_timeouts_in_thread_mode_run_on_their_own_clock():
         emcy = [m for m in frames if m.arbitration_id == 0x80 + n]
         assert len(emcy) == 1 and struct.unpack(EMCY, bytes(emcy[0].data)) == (0x8250, 0x11, SOD)
         assert dcfg.command_timeout <= emcy[0].timestamp - last <= dcfg.command_timeout + slack
+
+
+def test_deadlines_run_from_the_frames_receive_timestamps():
+    """With the real clock the RPDO1 deadline runs from when the frame reached the bus (its receive
+    timestamp), not from when the drives got round to it; a timestamp older than a wall-clock step
+    could explain counts as now; with a simulated clock the handling time counts. (The sending
+    virtual bus keeps the timestamps the test gives its frames.)"""
+    cfg = config.default()
+    for clock in (time.monotonic, Clock()):
+        channel = f"m-{uuid.uuid4().hex}"
+        master = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        emu = Emulated402Drives(build_plant(cfg), channel=channel, node_ids=(1,), clock=clock)
+        try:
+            assert emu.rx_timestamps is (clock is time.monotonic)
+            master.send(can.Message(arbitration_id=0x000, data=[0x01, 0], is_extended_id=False,
+                                    timestamp=time.time()))                        # NMT start
+            emu.poll()
+            assert emu.node(1).nmt == 5
+            for age in (0.01, 0.5):       # a frame queued for 10 ms; a "500 ms old" one = a clock step
+                mono, wall = time.monotonic(), time.time()
+                master.send(can.Message(arbitration_id=0x201, data=bytes(3), is_extended_id=False,
+                                        timestamp=wall - age))                     # power-on RPDO1
+                handled = clock()
+                emu.poll()
+                t_rpdo = emu.node(1).t_rpdo
+                if clock is not time.monotonic:
+                    assert t_rpdo == handled
+                elif age < 0.05:
+                    assert abs(t_rpdo - (mono - age)) < 0.002
+                else:
+                    assert t_rpdo >= handled
+        finally:
+            emu.close()
+            master.shutdown()
+    given = can.Bus(interface="virtual", channel=f"m-{uuid.uuid4().hex}")
+    emu = Emulated402Drives(build_plant(cfg), channel="unused", bus=given, node_ids=(1,))
+    assert not emu.rx_timestamps                                # an unknown bus: its timestamps are not trusted
+    emu.close()

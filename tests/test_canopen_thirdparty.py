@@ -1,8 +1,8 @@
 """A third-party CANopen master (the ``canopen`` package) drives our emulated CiA 402 drives.
 
 Real python-can virtual bus; the emulated drives serve it from their own
-thread. The master uses only canopen's public API and our EDS file (exported
-from the object dictionary, read back by canopen's EDS parser): NMT, SDO
+thread. The master uses only canopen's public API and the shipped EDS file
+(drivers/canopen402/rtctrl-drive.eds, read by canopen's EDS parser): NMT, SDO
 upload of the power-on PDO configuration, PDO remapping with ``PdoMap.save``,
 mode of operation, the 402 state machine of ``BaseNode402`` over TPDO
 statuswords, SYNC-driven PDO exchange.
@@ -19,6 +19,7 @@ import canopen
 import numpy as np
 
 from drivers.canopen402 import objects as ob
+from drivers.canopen402.eds import SHIPPED_EDS
 from drivers.canopen402.state402 import S402
 from rtctrl import config
 from rtctrl.assembly import build_plant
@@ -42,9 +43,8 @@ def _wait(predicate, timeout=3.0, what="condition"):
         time.sleep(0.002)
 
 
-def test_basenode402_enables_emulated_drive_and_exchanges_pdos(tmp_path):
+def test_basenode402_enables_emulated_drive_and_exchanges_pdos():
     channel = f"tp-{uuid.uuid4().hex}"
-    eds = ob.export_eds(tmp_path / "rtctrl_drive.eds", 1, rated_torque=RATED, counts_per_rev=CPR)
     plant = _plant()
     with Emulated402Drives(plant, channel=channel, rated_torque=RATED, counts_per_rev=CPR,
                            heartbeat=0.05) as emu:
@@ -52,7 +52,7 @@ def test_basenode402_enables_emulated_drive_and_exchanges_pdos(tmp_path):
         net = canopen.Network()
         net.connect(interface="virtual", channel=channel)
         try:
-            node = canopen.BaseNode402(1, str(eds))
+            node = canopen.BaseNode402(1, str(SHIPPED_EDS))
             net.add_node(node)
             node.nmt.state = "PRE-OPERATIONAL"
             node.nmt.wait_for_heartbeat(2.0)
@@ -180,18 +180,17 @@ def test_dropped_sync_drops_every_tpdo_of_the_node():
             bus.shutdown()
 
 
-def test_basenode402_enables_emulated_drive_by_sdo_alone(tmp_path):
-    """No SYNC and no PDO: canopen's BaseNode402 writes the controlword and reads the statusword by SDO
-    (its fallback without a PDO configuration); the emulated drive follows each controlword at once,
-    as a real drive does, and ends a quick stop (0x605A = 2) by its own clock."""
+def test_basenode402_enables_emulated_drive_by_sdo_alone():
+    """No SYNC producer and no PDO: canopen's BaseNode402 on the shipped EDS writes the controlword and
+    reads the statusword by SDO (its fallback without a PDO configuration); the emulated drive follows
+    each controlword at once, as a real drive does, and ends a quick stop (0x605A = 2) by its own clock."""
     channel = f"tp-{uuid.uuid4().hex}"
-    eds = ob.export_eds(tmp_path / "rtctrl_drive.eds", 1, rated_torque=RATED, counts_per_rev=CPR)
     with Emulated402Drives(_plant(), channel=channel, rated_torque=RATED, counts_per_rev=CPR) as emu:
         emu.start()
         net = canopen.Network()
         net.connect(interface="virtual", channel=channel)
         try:
-            node = canopen.BaseNode402(1, str(eds))
+            node = canopen.BaseNode402(1, str(SHIPPED_EDS))
             net.add_node(node)
             node.nmt.wait_for_heartbeat(2.0)
             assert node.nmt.state == "PRE-OPERATIONAL"          # SDO only: no PDO is exchanged
@@ -209,13 +208,3 @@ def test_basenode402_enables_emulated_drive_by_sdo_alone(tmp_path):
         finally:
             net.disconnect()
 
-
-def test_eds_documents_the_self_protection_objects(tmp_path):
-    """canopen's EDS import reads back the liveness objects, the RPDO1 event timer and 0x6007."""
-    eds = ob.export_eds(tmp_path / "rtctrl_drive.eds", 1)
-    od = canopen.import_od(str(eds), 1)
-    counter = od[ob.MASTER_COUNTER]
-    assert counter.pdo_mappable and counter.data_type == canopen.objectdictionary.UNSIGNED8
-    assert od[ob.LIVENESS_LIMIT].default == 0 and od[ob.ABORT_CONNECTION].default == 1
-    assert od[ob.RPDO_COMM][ob.PDO_EVENT_TIMER].name == "Event timer"
-    assert od[ob.RPDO_COMM][0].default == ob.PDO_EVENT_TIMER

@@ -123,7 +123,7 @@ def test_cli_compare_writes_table_and_all_figures(tmp_path: Path) -> None:
     out = tmp_path / "cmp"
     proc = _run_cli(out, "--tradeoff")
     assert proc.returncode == 0, proc.stderr
-    assert "compare [" in proc.stderr and "100.0 %" in proc.stderr          # the progress bar
+    assert "\r" not in proc.stderr and "cycle" not in proc.stderr       # no progress bar into a pipe
     with open(out / "metrics.csv", newline="") as fh:
         rows = list(csv.reader(fh))
     header, body = rows[0], rows[1:]

@@ -206,3 +206,45 @@ def test_reference_window_from_the_table_and_past_it_are_the_same():
         ref.window_into(k - 1, expect.shape[0], Ts, expect)
         np.testing.assert_array_equal(ctl.R, expect)
         np.testing.assert_allclose(ctl.R[0], p, atol=1e-15)
+
+
+def test_anytime_fallback_follows_the_last_plan_with_state_feedback():
+    """u_k = U_j + K_x (x̂_k − x̂_{k0+j|k0}) for j = k − k0 < N, the predicted state from the
+    closed form A^j x0 + Σ_{i<j} A^{j−1−i} B u_i (the follower steps the recursion lazily, also
+    across skipped indices); before any plan and past the horizon the static law runs."""
+    from rtctrl.control.controllers import AnytimeSolve
+    from rtctrl.control.ha_laws import ReferenceLaw
+
+    rng = np.random.default_rng(7)
+    n, m, N = 4, 4, 6
+    A = 0.9 * np.eye(n) + 0.05 * rng.standard_normal((n, n))
+    B = rng.standard_normal((n, m))
+    U = rng.standard_normal(N * m)
+    x0, r = rng.standard_normal(n), rng.standard_normal(2)
+    law = ReferenceLaw(rng.standard_normal((m, n)), rng.standard_normal((m, 2)))
+    anytime = AnytimeSolve(law, n, m, N)
+    out = np.empty(m)
+
+    def static(x):
+        return law.K_x @ x + law.K_r @ r
+
+    def predicted(j):
+        mp = np.linalg.matrix_power
+        return mp(A, j) @ x0 + sum((mp(A, j - 1 - i) @ B @ U[i * m:(i + 1) * m] for i in range(j)), np.zeros(n))
+
+    x = rng.standard_normal(n)
+    anytime.follow(3, x, r, out)                               # no plan yet
+    np.testing.assert_allclose(out, static(x), rtol=1e-13)
+    anytime.remember(10, x0, A, B, U)
+    for j in (0, 1, 4, 5):                                     # 2, 3 skipped
+        e = 1e-2 * rng.standard_normal(n)
+        anytime.follow(10 + j, predicted(j) + e, r, out)
+        np.testing.assert_allclose(out, U[j * m:(j + 1) * m] + law.K_x @ e, rtol=1e-11, atol=1e-13)
+    anytime.follow(10 + N, x, r, out)                          # past the plan's horizon
+    np.testing.assert_allclose(out, static(x), rtol=1e-13)
+    anytime.remember(20, x0, A, B, U)                          # a new plan restarts the prediction
+    anytime.follow(22, predicted(2), r, out)
+    np.testing.assert_allclose(out, U[2 * m:3 * m], rtol=1e-11, atol=1e-13)
+    anytime.reset()
+    anytime.follow(21, x, r, out)
+    np.testing.assert_allclose(out, static(x), rtol=1e-13)

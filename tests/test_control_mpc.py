@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from control_fixtures import classical_gains, config
+from mpc_dense import dense_problem
 from rtctrl.control.controllers import C_POS
 from rtctrl.control.mpc import MpcProblem, Prediction
 from rtctrl.errors import ControlError
@@ -110,6 +111,28 @@ def test_qr_and_fast_solves_agree(robot_case, fast, q_du):
     assert np.abs(Uq).max() > 1e-3                       # a non-trivial solution
     assert np.abs(Uq - Uc).max() <= 1e-9 * max(1.0, np.abs(Uq).max())
     assert abs(jq - jc) <= 1e-9 * max(1.0, jq)
+
+
+@pytest.mark.parametrize("n_h", [1, 2, 7, 20])
+@pytest.mark.parametrize("modified", [False, True])
+def test_structured_normal_equations_equal_dense_least_squares(n_h, modified):
+    """H, g of the Toeplitz prefix-sum build are 𝒜ᵀ𝒜, 𝒜ᵀb of the dense stacked problem, and
+    the Cholesky solve is its least-squares solution (numpy lstsq on 𝒜, b built by loops)."""
+    A, B, C, Kx, Kr, rng = random_case(4)
+    x, R = rng.standard_normal(4), rng.standard_normal((n_h + 1, 2))
+    q_yr, q_u, q_du = (1.0, 0.7), (0.1, 0.2, 0.05, 0.3), ((0.3, 0.1, 0.0, 0.2) if modified else None)
+    pb = MpcProblem(C, 4, n_h, q_yr, q_u, q_du, Kx, Kr, keep_hessian=True)
+    pb.build(A, B)
+    U, sj = pb.solve(x, R)
+    H, g, bb = pb.qp_data()
+    Ad, bd = dense_problem(A, B, C, n_h, np.array(q_yr), np.array(q_u), x, R,
+                           None if q_du is None else np.array(q_du), Kx, Kr)
+    np.testing.assert_allclose(H, Ad.T @ Ad, rtol=0, atol=1e-12 * np.abs(Ad.T @ Ad).max())
+    np.testing.assert_allclose(g, Ad.T @ bd, rtol=0, atol=1e-12 * np.abs(Ad.T @ bd).max())
+    assert bb == pytest.approx(bd @ bd, rel=1e-13)
+    ref = np.linalg.lstsq(Ad, bd, rcond=None)[0]
+    assert np.abs(U - ref).max() <= 1e-9 * np.abs(ref).max()
+    assert sj == pytest.approx(np.linalg.norm(Ad @ ref - bd), rel=1e-9)
 
 
 def test_reduced_solver_falls_back_when_b_lacks_the_mechanical_structure():

@@ -50,6 +50,33 @@ def test_sim_backend_steps_the_plant_once_per_write():
     drives.shutdown()
 
 
+def test_sim_drives_hold_a_command_only_until_their_command_timeout():
+    """elapse(n) holds the last command, as real drives do, for at most drives.command_timeout;
+    past it the drives quick-stop themselves (zero torque, EMCY, FAULT), like the CiA 402 drives."""
+    from drivers.base import EV_EMCY
+
+    cfg = _cfg()
+    cfg = dataclasses.replace(cfg, drives=dataclasses.replace(cfg.drives, command_timeout=0.01))  # 5 periods
+    drives = open_drives(cfg)
+    assert drives.hold_periods == 5
+    reference = build_plant(cfg)
+    drives.configure()
+    drives.activate()
+    u = np.array([0.1, -0.05, 0.02, 0.0])
+    drives.read()
+    drives.write(u)
+    drives.elapse(3)                            # within the timeout: held
+    assert drives.state == DriveState.ACTIVE
+    drives.elapse(4)                            # 1 + 3 held; the 5th is held, the other 3 are zero torque
+    assert drives.state == DriveState.FAULT
+    assert any(code == EV_EMCY and "command timeout" in text for _, code, text in drives.events)
+    for torque in [u] * 5 + [np.zeros(4)] * 3:
+        reference.step(torque)
+    assert drives.plant.k == reference.k == 8
+    assert np.array_equal(drives.plant.encoder_angles(), reference.encoder_angles())
+    drives.shutdown()
+
+
 def test_sim_read_without_write_lets_a_period_pass_with_zero_torque():
     drives = open_drives(_cfg())
     drives.configure()

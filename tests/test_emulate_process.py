@@ -249,9 +249,9 @@ def test_stopped_daemon_drives_quick_stop_by_themselves(netns, tmp_path):
         t_sync = max(t for t, cid, _ in frames if cid == 0x80 and t < t_emcy)
         t_cmd = min(t_rpdo, t_sync)
         assert t_cmd < t_stop + 0.05                       # the last command came before the stop
-        # issue 10 asks for timeout + one period; measured here on a quiet machine: timeout + 2.5 periods
-        # (~205 ms: the emulator thread's wake-up granularity), so the bound is timeout + 5 periods for now
-        assert timeout - 0.0005 <= t_emcy - t_cmd <= timeout + 5 * period, (n, t_emcy - t_rpdo, t_emcy - t_sync)
+        # issue 10: within the timeout plus one period (the drives time their deadlines from the frames'
+        # kernel receive timestamps and serve from a lone, frozen-GC thread: measured 200.1-201.7 ms)
+        assert timeout - 0.0005 <= t_emcy - t_cmd <= timeout + period, (n, t_emcy - t_rpdo, t_emcy - t_sync)
         after = [d for t, cid, d in frames if cid == 0x180 + n and t > t_emcy]
         assert after, f"node {n}: no TPDO after the reaction"
         sw, _pos, torque = struct.unpack("<Hih", after[0])

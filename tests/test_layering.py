@@ -49,7 +49,8 @@ ROOTS = ("rtctrl", "drivers", "sim_hw")
 #: the package ``a.b`` and everything below it. The longest matching entry wins.
 LAYERS: dict[str, tuple[str, ...]] = {
     "vocabulary": ("rtctrl", "rtctrl.errors", "rtctrl.schema", "rtctrl.record", "rtctrl.command_rules",
-                   "rtctrl.protocols", "rtctrl.lazy", "rtctrl.metrics", "rtctrl.budget"),
+                   "rtctrl.protocols", "rtctrl.lazy", "rtctrl.metrics", "rtctrl.budget",
+                   "rtctrl.notify"),                          # sd_notify: stdlib only
     "model":      ("rtctrl.model.*",),
     "drivers":    ("drivers.*",),
     "sim_hw":     ("sim_hw.*",),
@@ -61,6 +62,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "config":     ("rtctrl.config", "rtctrl.configdoc"),      # the loader and its reference generator
     "assembly":   ("rtctrl.assembly",),
     "compare":    ("rtctrl.compare.*",),
+    "study":      ("rtctrl.study.*",),
     "commands":   ("rtctrl.commands.*", "rtctrl.cli", "rtctrl.__main__"),
 }
 
@@ -89,8 +91,9 @@ ALLOWED: dict[str, frozenset[str]] = {
     "recording":  frozenset({"vocabulary", "loop"}),
     "telemetry":  frozenset({"vocabulary", "loop", "recording"}),
     "config":     frozenset({"vocabulary", SETTINGS, "model", "drivers.canopen402.bus"}),
-    "assembly":   _EVERYTHING - {"compare", "commands"},
+    "assembly":   _EVERYTHING - {"compare", "study", "commands"},
     "compare":    _EVERYTHING - {"commands"},
+    "study":      _EVERYTHING - {"commands"},
     "commands":   _EVERYTHING,
 }
 

@@ -347,23 +347,14 @@ def test_no_gate_on_a_simulated_clock():
     assert res.certificate is None and not any(e[1] == "certificate" for e in res.events)
 
 
-def test_the_mpc_falls_back_to_the_certified_law_when_its_solve_would_miss_the_deadline():
-    """On the simulated clock the solves are made to take 3 periods for a while: once the
-    measured budget no longer fits, the cycles apply the static H_a law u = K_x x + K_r r
-    instead (solver_status FALLBACK) and do not miss; when the solves are fast again the
-    budget decays and the MPC comes back."""
-    from control_fixtures import classical_gains
-    from rtctrl.control.ha_laws import ReferenceLaw
-    from rtctrl.control.torque_limits import saturate
-    from rtctrl.record import SolverStatus
-
-    cfg = _cfg("controller.kind=mpc_ha_reference", "trajectory.t_end=1.0")
+def _slow_solve_run(cfg, gains, slow, follow_plan=True):
+    """A simulated-clock run in which the MPC's solves take 3 periods while t is in ``slow``."""
     parts = Assembly(cfg)
-    gains = classical_gains(cfg)
     ctl = parts.controller(gains=gains)
+    if not follow_plan:
+        ctl.anytime.N = 0                  # no plan to follow: every fallback is the static law
     clock = SimulatedClock()
     solve = ctl.problem.solve
-    slow = (0.2, 0.4)                      # s of simulated time in which a solve takes 3 periods
 
     def timed_solve(x, R):
         if slow[0] <= clock.now() < slow[1]:
@@ -377,18 +368,50 @@ def test_the_mpc_falls_back_to_the_certified_law_when_its_solve_would_miss_the_d
         res = parts.run(clock=clock, drives=drives, controller=ctl, sinks=[sink])
     finally:
         drives.shutdown()
-    recs = sink.records
+    return res, sink.records
+
+
+def test_the_mpc_falls_back_when_its_solve_would_miss_the_deadline():
+    """On the simulated clock the solves are made to take 3 periods for a while: once the
+    measured budget no longer fits, the cycles follow the last plan with K_x feedback (or,
+    past its horizon, the static H_a law u = K_x x + K_r r) instead (solver_status FALLBACK)
+    and do not miss; when the solves are fast again the budget decays and the MPC comes back.
+    Following the plan keeps the MPC's preview: it tracks closer to the undisturbed run than
+    the static law does."""
+    from control_fixtures import classical_gains
+    from rtctrl.control.ha_laws import ReferenceLaw
+    from rtctrl.control.torque_limits import saturate
+    from rtctrl.record import SolverStatus
+
+    # an S the controller can track (the short test S of 0.4 s saturates the torques)
+    cfg = _cfg("controller.kind=mpc_ha_reference", "trajectory.t_start=0.1", "trajectory.duration=2.0",
+               "trajectory.t_end=2.2")
+    gains = classical_gains(cfg)
+    slow = (0.6, 1.2)                      # s of simulated time in which a solve takes 3 periods
+    res, recs = _slow_solve_run(cfg, gains, slow)
     fell = recs["solver_status"] == SolverStatus.FALLBACK
     assert res.reason == "completed" and fell.any() and res.stats["fallbacks"] == int(fell.sum())
     assert recs["missed"].any() and not recs["missed"][fell].any()      # slow solves miss, fallbacks do not
     in_slow = (recs["t_deadline"] >= slow[0]) & (recs["t_deadline"] < slow[1])
     assert fell[in_slow].sum() > recs["missed"][in_slow].sum()            # fallbacks replaced misses
     assert not fell[-1]                                                    # the solve came back
+
+    _, static = _slow_solve_run(cfg, gains, slow, follow_plan=False)
+    fell_s = static["solver_status"] == SolverStatus.FALLBACK
     law = ReferenceLaw(gains.K_x, gains.K_r)
-    for rec in recs[fell][:20]:
+    for rec in static[fell_s][:20]:        # without a plan the fallback is exactly the static law
         u = law(rec["xhat"], rec["r"], np.zeros(4))
         saturate(u, cfg.robot.u_max)
         np.testing.assert_allclose(rec["u"], u, rtol=1e-12, atol=1e-15)
+    _, quiet = _slow_solve_run(cfg, gains, (0.0, 0.0))
+    assert not (quiet["solver_status"] == SolverStatus.FALLBACK).any()
+
+    def err(r):                            # RMS tracking error over the slow window
+        w = (r["t_deadline"] >= slow[0]) & (r["t_deadline"] < slow[1])
+        return np.sqrt(np.mean(np.sum((r["y"][w] - r["r"][w]) ** 2, axis=1)))
+
+    # measured: quiet 0.27 mm, following the plan 0.72 mm, the static law 13 mm (its K_r lags)
+    assert err(recs) - err(quiet) < 0.1 * (err(static) - err(quiet))
 
 
 def test_statistics_past_the_trajectory_stay_right():

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -153,3 +154,18 @@ def test_state_rules():
                 assert verb in why and state in why
     assert "already running" in refusal("start_trajectory", "ACTIVE", True)
     assert refusal("stop", "ACTIVE", True) is None
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_a_zenoh_files_users_dictionary_is_found_next_to_it_from_any_folder(tmp_path, monkeypatch):
+    """zenoh reads ``dictionary_file`` relative to the working directory; a daemon under systemd
+    (or from an installed wheel) starts elsewhere, so we resolve it against the JSON5 file."""
+    from rtctrl.telemetry.session import _from_file
+
+    monkeypatch.chdir(tmp_path)
+    for name in ("zenoh-acl.json5", "zenoh-router.json5"):
+        conf = _from_file(ROOT / "config" / name, "telemetry.zenoh_config")
+        path = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
+        assert Path(path) == ROOT / "config" / "zenoh-users.txt" and Path(path).is_file()

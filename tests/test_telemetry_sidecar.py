@@ -126,7 +126,7 @@ def _shipped(tmp_path: Path, name: str, endpoint: str) -> Path:
     text = (ROOT / "config" / name).read_text()
     for example in ("tcp/127.0.0.1:7447", "tcp/0.0.0.0:7447", "tcp/10.0.0.2:7447"):
         text = text.replace(example, endpoint)
-    text = text.replace('"config/zenoh-users.txt"', json.dumps(str(ROOT / "config" / "zenoh-users.txt")))
+    text = text.replace('"zenoh-users.txt"', json.dumps(str(ROOT / "config" / "zenoh-users.txt")))
     path = tmp_path / name
     path.write_text(text)
     return path

@@ -1,6 +1,8 @@
 """CiA 402 master over python-can: composes setup, the cyclic codec and fault detection.
 
-* :mod:`drivers.canopen402.setup` - NMT boot and SDO configuration (``configure()``, not RT);
+* :mod:`drivers.canopen402.setup` - NMT boot and SDO configuration (``configure()``, not RT), on the
+  object dictionary of the EDS / DCF ``drives.eds`` (:mod:`drivers.canopen402.eds`; each node's
+  identity 0x1018 checked against it);
 * :mod:`drivers.canopen402.codec` - the cyclic frames (RPDO1 + SYNC out; TPDO1, EMCY,
   heartbeat in; velocity from the encoder counts);
 * :mod:`drivers.canopen402.faults` - fault detection, a pure function of a cycle's samples;

@@ -2,7 +2,15 @@
 
 One definition, used by the master (SDO types, the PDO codec), by the
 emulated drives (``canopen.LocalNode`` with its SDO server) and by third-party
-masters (:func:`export_eds` writes it as an EDS file for ``canopen.BaseNode402``).
+masters: the shipped EDS ``drivers/canopen402/rtctrl-drive.eds`` is generated from
+:func:`build_od` (:mod:`drivers.canopen402.eds`; a test checks that the shipped file is
+what the generator writes, and that canopen's EDS import reads it back object for object).
+
+Identity (CiA 301 0x1018, mandatory): vendor id :data:`VENDOR_ID` (0x00525443, "RTC" in
+ASCII: rtctrl has no vendor id assigned by CiA, and this value is not one of the assigned
+ones, which are small numbers), product code :data:`PRODUCT_CODE`, revision number
+:data:`REVISION_NUMBER` (major << 16 | minor), serial number per device. The master checks
+vendor id and product code against the EDS it is given (``drives.eds``) at configure.
 
 The cyclic mapping the master configures (bytes little endian, CiA 301)::
 
@@ -46,7 +54,6 @@ for the three supervision errors.
 from __future__ import annotations
 
 import struct
-from pathlib import Path
 
 import canopen
 from canopen import objectdictionary as odm
@@ -62,6 +69,7 @@ ERROR_REGISTER = 0x1001
 COB_ID_SYNC = 0x1005
 CYCLE_PERIOD = 0x1006
 HEARTBEAT_TIME = 0x1017
+IDENTITY = 0x1018               # identity record: sub 1 vendor id, 2 product code, 3 revision, 4 serial (u32)
 RPDO_COMM = 0x1400
 RPDO_MAP = 0x1600
 TPDO_COMM = 0x1800
@@ -88,6 +96,13 @@ COMMUNICATION_AREA = range(0x1000, 0x2000)   # CiA 301 communication profile obj
 PDO_MAP_OFFSET = RPDO_MAP - RPDO_COMM        # mapping record index = communication record index + this
 PDO_INHIBIT_TIME = 3            # sub-index of a PDO communication record: inhibit time u16 (100 us)
 PDO_EVENT_TIMER = 5             # sub-index: event timer u16 ms (RPDO: deadline monitoring)
+ID_VENDOR, ID_PRODUCT, ID_REVISION, ID_SERIAL = 1, 2, 3, 4     # sub-indices of 0x1018
+
+VENDOR_ID = 0x00525443          # "RTC": not a CiA-assigned vendor id (see the module docstring)
+PRODUCT_CODE = 0x00000402       # the emulated CiA 402 cyclic synchronous torque drive
+REVISION_NUMBER = 0x00010000    # 1.0 (major << 16 | minor)
+#: bit rates the emulated drive supports (bit/s): every CiA 301 bit rate (any python-can bus)
+BAUD_RATES = (10_000, 20_000, 50_000, 125_000, 250_000, 500_000, 800_000, 1_000_000)
 
 MODE_NONE = 0                   # no mode of operation selected (power-on)
 MODE_CST = 10                   # cyclic synchronous torque
@@ -157,13 +172,22 @@ def _record(name: str, index: int, members: list[ODVariable]) -> ODRecord:
     return rec
 
 
+def _node_relative(var: ODVariable, base: int, node_id: int) -> ODVariable:
+    """``var`` defaults to ``base`` + node id, written ``$NODEID+base`` in an EDS (CiA 306)."""
+    var.default = base + node_id
+    # canopen's EDS import sets (and its export writes) default_raw, which ODVariable does not declare
+    var.default_raw = f"$NODEID+0x{base:X}"  # type: ignore[attr-defined]
+    var.relative = True
+    return var
+
+
 def _pdo_objects(od: canopen.ObjectDictionary, comm: int, mapping: int, cob_base: int, node_id: int,
                  defaults: tuple, enabled: bool, kind: str) -> None:
     """One PDO's communication record and mapping array."""
-    cob = (cob_base + node_id) | (0 if enabled else pr.PDO_DISABLED)
+    cob = cob_base | (0 if enabled else pr.PDO_DISABLED)
     od.add_object(_record(f"{kind} communication parameter {(comm & 0xFF) + 1}", comm, [
         _var("Highest sub-index supported", comm, 0, odm.UNSIGNED8, "const", PDO_EVENT_TIMER),
-        _var("COB-ID", comm, 1, odm.UNSIGNED32, "rw", cob),
+        _node_relative(_var("COB-ID", comm, 1, odm.UNSIGNED32, "rw"), cob, node_id),
         _var("Transmission type", comm, 2, odm.UNSIGNED8, "rw", pr.TRANS_SYNC_EVERY),
         _var("Inhibit time", comm, PDO_INHIBIT_TIME, odm.UNSIGNED16, "rw", 0, unit="100 us"),
         _var("Event timer", comm, PDO_EVENT_TIMER, odm.UNSIGNED16, "rw", 0, unit="ms"),
@@ -177,16 +201,25 @@ def _pdo_objects(od: canopen.ObjectDictionary, comm: int, mapping: int, cob_base
 
 
 def build_od(node_id: int, *, rated_torque: float = 0.25, counts_per_rev: int = 1_048_576,
-             heartbeat: float = 0.1, max_torque_permille: int = 4000) -> canopen.ObjectDictionary:
+             heartbeat: float = 0.1, max_torque_permille: int = 4000, vendor_id: int = VENDOR_ID,
+             product_code: int = PRODUCT_CODE, revision: int = REVISION_NUMBER,
+             serial: int = 0) -> canopen.ObjectDictionary:
     """The object dictionary of one drive (defaults = its power-on values).
 
     ``rated_torque`` N m (stored in mN m), ``counts_per_rev`` counts per arm
-    revolution, ``heartbeat`` s (stored in ms).
+    revolution, ``heartbeat`` s (stored in ms); ``vendor_id``, ``product_code``,
+    ``revision``, ``serial``: the identity 0x1018 (and the EDS's [DeviceInfo]).
     """
     od = canopen.ObjectDictionary()
     od.node_id = node_id
     info = od.device_information
     info.vendor_name, info.product_name = "rtctrl", "emulated CiA 402 torque drive"
+    info.vendor_number, info.product_number, info.revision_number = vendor_id, product_code, revision
+    info.order_code = "rtctrl-emulated402"
+    info.allowed_baudrates = set(BAUD_RATES)
+    info.simple_boot_up_slave, info.simple_boot_up_master = True, False
+    info.granularity = 8                            # PDO mapping granularity (bits): byte-aligned entries
+    info.dynamic_channels_supported = info.group_messaging = info.LSS_supported = False
     info.nr_of_RXPDO = info.nr_of_TXPDO = N_PDO     # type: ignore[assignment]  # canopen annotates bool
     U8, U16, U32, I8, I16, I32 = (odm.UNSIGNED8, odm.UNSIGNED16, odm.UNSIGNED32, odm.INTEGER8,
                                   odm.INTEGER16, odm.INTEGER32)
@@ -214,6 +247,13 @@ def build_od(node_id: int, *, rated_torque: float = 0.25, counts_per_rev: int = 
         _var("Supported drive modes", SUPPORTED_MODES, 0, U32, "ro", 1 << (MODE_CST - 1)),
     ):
         od.add_object(v)
+    od.add_object(_record("Identity object", IDENTITY, [
+        _var("Highest sub-index supported", IDENTITY, 0, U8, "const", ID_SERIAL),
+        _var("Vendor-ID", IDENTITY, ID_VENDOR, U32, "ro", vendor_id),
+        _var("Product code", IDENTITY, ID_PRODUCT, U32, "ro", product_code),
+        _var("Revision number", IDENTITY, ID_REVISION, U32, "ro", revision),
+        _var("Serial number", IDENTITY, ID_SERIAL, U32, "ro", serial),
+    ]))
     od.add_object(_record("Position encoder resolution", ENCODER_RESOLUTION, [
         _var("Highest sub-index supported", ENCODER_RESOLUTION, 0, U8, "const", 2),
         _var("Encoder increments", ENCODER_RESOLUTION, 1, U32, "rw", counts_per_rev),
@@ -226,12 +266,4 @@ def build_od(node_id: int, *, rated_torque: float = 0.25, counts_per_rev: int = 
     return od
 
 
-def export_eds(path: str | Path, node_id: int, **kwargs) -> Path:
-    """Write the object dictionary of :func:`build_od` as an EDS file (for third-party masters)."""
-    path = Path(path)
-    odm.export_od(build_od(node_id, **kwargs), str(path), doc_type="eds")
-    return path
-
-
-__all__ = [name for name in dir() if name.isupper()] + ["build_od", "export_eds", "pdo_struct", "map_entry",
-                                                            "split_map_entry"]
+__all__ = [name for name in dir() if name.isupper()] + ["build_od", "pdo_struct", "map_entry", "split_map_entry"]

@@ -2,8 +2,10 @@
 
 Uses the ``canopen`` package (public API only): NMT (reset communication, wait
 for every boot-up, start all nodes, wait for their operational heartbeats) and
-SDO through ``RemoteNode`` with our object dictionary. Per node,
-:func:`setup_node` checks the device type (CiA 402), the motor rated torque
+SDO through ``RemoteNode`` with the object dictionary of the EDS / DCF ``drives.eds``
+(default: the shipped EDS of our emulated drive, :mod:`drivers.canopen402.eds`). Per node,
+:func:`setup_node` checks the identity 0x1018 (vendor id, product code) against the
+EDS, the device type (CiA 402), the motor rated torque
 0x6076 and the encoder resolution 0x608F against ``drives.rated_torque`` /
 ``drives.counts_per_rev``; writes the heartbeat producer time 0x1017, COB-ID
 SYNC 0x1005, cycle period 0x1006 (the control period in us), quick stop option
@@ -24,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import can
 import canopen
 
+from drivers.canopen402 import eds
 from drivers.canopen402 import objects as ob
 from drivers.canopen402 import protocol as pr
 from drivers.canopen402.state402 import QS_OPTION_RAMP_TO_DISABLED
@@ -83,9 +86,11 @@ def configure_drives(bus: can.BusABC, settings: DrivesConfig, *, period: float, 
 
     ``period`` s is written as the cycle period 0x1006, ``max_torque_permille`` as 0x6072.
     Raises :class:`DriveTimeoutError` (no boot-up / operational heartbeat within
-    ``drives.boot_timeout``, SDO timeout), :class:`ConfigError` (rated torque or encoder
-    resolution differ from the settings), :class:`DriveError` (anything else refused).
+    ``drives.boot_timeout``, SDO timeout), :class:`ConfigError` (``drives.eds`` unreadable or
+    incomplete, a node's identity differs from it, rated torque or encoder resolution differ
+    from the settings), :class:`DriveError` (anything else refused).
     """
+    ods = {nid: eds.load(settings.eds, nid) for nid in settings.node_ids}     # before touching the bus
     network = canopen.Network(bus)
     network.NOTIFIER_CYCLE = _NOTIFIER_CYCLE
     node_ids = tuple(settings.node_ids)
@@ -104,7 +109,7 @@ def configure_drives(bus: can.BusABC, settings: DrivesConfig, *, period: float, 
     try:
         nodes = {}
         for nid in node_ids:
-            node = canopen.RemoteNode(nid, ob.build_od(nid))
+            node = canopen.RemoteNode(nid, ods[nid])
             node.sdo.RESPONSE_TIMEOUT = settings.sdo_timeout
             network.add_node(node)
             nodes[nid] = node
@@ -133,10 +138,33 @@ def _wait_all(events: dict[int, threading.Event], settings: DrivesConfig, what: 
                                     f"{settings.boot_timeout:g} s (drives.channel={settings.channel})")
 
 
+def check_identity(node: canopen.RemoteNode, nid: int, settings: DrivesConfig) -> None:
+    """Compare node ``nid``'s vendor id and product code (0x1018 sub 1 / 2, SDO upload) with those its
+    EDS declares (:func:`drivers.canopen402.eds.identity`); :class:`ConfigError` naming ``drives.eds``,
+    the node and both values on a mismatch, :class:`DriveError` when the node refuses the read."""
+    expected = eds.identity(node.object_dictionary)
+    found = []
+    for sub in (ob.ID_VENDOR, ob.ID_PRODUCT):
+        try:
+            found.append(node.sdo[ob.IDENTITY][sub].raw)
+        except canopen.SdoAbortedError as exc:
+            raise DriveError(f"node {nid} refused the SDO read of its identity 0x1018 sub {sub} ({exc}): "
+                             "not a CiA 301 device, or not the drive drives.eds describes") from None
+    names = ("vendor id", "product code")
+    wrong = [(name, want, got) for name, want, got in zip(names, expected, found)
+             if want is not None and want != got]
+    if wrong:
+        said = ", ".join(f"{name} 0x{got:08X} (expected 0x{want:08X})" for name, want, got in wrong)
+        raise ConfigError("drives.eds", f"node {nid} reports {said} in 0x1018, which {eds.resolve(settings.eds)} "
+                          "does not describe: another drive at this node id (drives.node_ids), or the wrong "
+                          "EDS / DCF")
+
+
 def setup_node(node: canopen.RemoteNode, nid: int, settings: DrivesConfig, *, period: float,
                max_torque_permille: int) -> None:
     """Check node ``nid``'s identity and scaling, write its parameters, map and verify RPDO1 / TPDO1 (SDO)."""
     sdo = node.sdo
+    check_identity(node, nid, settings)
     device_type = sdo[ob.DEVICE_TYPE].raw
     if device_type & 0xFFFF != ob.DEVICE_PROFILE_402:
         raise DriveError(f"node {nid} is not a CiA 402 drive (device type 0x{device_type:08X})")

@@ -466,3 +466,27 @@ def mean_anisotropy(A, B=None, C=None, D=None) -> float:
         Xi = D_ @ D_.T
     sign, logdet = np.linalg.slogdet(m * Xi / g2)
     return float(-0.5 * logdet) if sign > 0 else math.inf
+
+
+# ------------------------------------------------------------------ worst-case input
+@single_blas_thread
+def worst_case_filter(A, B=None, C=None, D=None, a: float | None = None) -> tuple[StateSpace, float]:
+    """(G_a, q_a): the worst-case shaping filter of F at mean anisotropy level a (spec §2, step 3).
+
+    G_q ~ (A + BL, B V, L, V) with V Vᵀ = Σ (Cholesky) at q = q_a of :func:`aniso_norm`,
+    so G_q G_q^* = (I − q F^*F)⁻¹ on the unit circle,
+    Ā(G_a) = a and ‖F G_a‖₂ / ‖G_a‖₂ = |||F|||_a: the input of bounded mean anisotropy
+    that F amplifies most. G_a is square (m x m, m = inputs of F), on F's (balanced)
+    states; its power ‖G_a‖₂² = m + δ is the one of the Riccati solution (normalise as
+    needed). ``worst_case_filter(A, B, C, D, a)`` or ``worst_case_filter(sys, a)``;
+    0 <= a < inf (a = 0: G = I, white noise). Not RT-safe.
+    """
+    sys, a = _split(A, B, C, D, a)
+    if a is None or not 0 <= a < math.inf:
+        raise DesignError(f"worst_case_filter needs a finite a >= 0, got {a!r}")
+    sys = balanced(sys)
+    _, q = aniso_norm(sys, a)
+    pt = aniso_point(sys, q)
+    A_, B_, _, _ = sys.arrays()
+    V = np.linalg.cholesky(pt.Sigma)
+    return StateSpace(A_ + B_ @ pt.L, B_ @ V, pt.L, V, dt=sys.dt), float(q)

@@ -28,6 +28,12 @@ Every attempt is recorded; if none passes, :class:`DesignError` lists them.
 sample period (``plant.dt``) and the design settings. :func:`load_or_design` loads a matching
 entry without importing cvxpy or solving anything; a missing, corrupted or
 mismatched entry is recomputed with a message.
+
+**Only what is needed.** ``needed`` names the (kind, problem) pairs a caller uses (the
+daemon: those of its controller kind, see :func:`rtctrl.assembly.design_needs`); only
+they are solved, so a design the controller does not use cannot stop it. An entry holds
+the pairs solved so far; a later call that needs more solves only the missing ones and
+stores the union. A needed design that fails raises one line naming it and the period.
 """
 from __future__ import annotations
 
@@ -36,7 +42,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Iterable
 
 import numpy as np
 
@@ -52,8 +58,10 @@ if TYPE_CHECKING:
 
 KINDS = ("h2", "hinf", "ha")
 PROBLEMS = ("reference", "output_feedback", "filter")
+#: Every (kind, problem) pair: what ``needed=None`` designs.
+ALL: tuple[tuple[str, str], ...] = tuple((k, p) for k in KINDS for p in PROBLEMS)
 #: Bump when the stored contents or the design procedure change.
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
 
 Progress = Callable[[str], None] | None
 
@@ -119,7 +127,8 @@ class FilterDesign:
 
 @dataclass(frozen=True)
 class RobotDesigns:
-    """All designs of one model/settings: dicts keyed by kind ("h2", "hinf", "ha").
+    """The designs of one model/settings: dicts keyed by kind ("h2", "hinf", "ha"), holding
+    the (kind, problem) pairs asked for (:meth:`covers`; all of them by default).
 
     ``plant`` is the generalised plant designed for (``plant.A`` is the design
     point's A), ``Ts`` [s] its sample period, ``x_op`` (4,) the operating point,
@@ -144,12 +153,16 @@ class RobotDesigns:
     settings: dict[str, object] = field(default_factory=dict)
 
     def records(self) -> list[ProblemRecord]:
-        """Every problem's record, in the order of KINDS x PROBLEMS."""
-        out = []
-        for kind in KINDS:
-            out += [self.reference[kind].record, self.output_feedback[kind].record,
-                    self.filters[kind].record]
-        return out
+        """The record of every problem designed, in the order of KINDS x PROBLEMS."""
+        return [entry.record for kind, problem in ALL for entry in [self._tables()[problem].get(kind)]
+                if entry is not None]
+
+    def _tables(self) -> dict[str, dict[str, Any]]:
+        return {"reference": self.reference, "output_feedback": self.output_feedback, "filter": self.filters}
+
+    def covers(self) -> frozenset[tuple[str, str]]:
+        """The (kind, problem) pairs this holds."""
+        return frozenset((k, p) for p, table in self._tables().items() for k in table)
 
     def table(self) -> str:
         """Human-readable table: gamma, achieved, ρ, status, times, formulation."""
@@ -207,19 +220,28 @@ def design_key(settings: DesignConfig, plant: GeneralizedPlant) -> str:
 
 # ------------------------------------------------------------------ solving
 def _attempts(problem: str, kind: str, d: DesignConfig, Ts: float) -> list[tuple[str, dict]]:
-    """Formulations to try, in order (see the module docstring)."""
+    """Formulations to try, in order (see the module docstring).
+
+    H∞ state and output feedback start with the output scale matched to the H∞ level
+    (``"scaling": "matched"``, see :func:`rtctrl.aniso.synthesis.matched_scaling`), which keeps
+    the scaled optimum below 1 at any period; the H2-scaled formulations follow as fallbacks.
+    """
     delta = [("delta", {"delta": Ts})] if d.delta_form else []
     std = [("standard", {"delta": None})]
     plain = delta + std
+    matched = {"scaling": "matched"} if d.scaling and problem != "filter" else {}
     if kind == "hinf":
         if problem == "output_feedback":
             ref = {"recondition": True, "recondition_slack": d.hinf_recondition_slack}
             label = f"recondition({d.hinf_recondition_slack:g})"
-            return [(f"{n}+{label}", {**kw, **ref}) for n, kw in delta] + plain + \
+            first = [(f"{n}+matched-scaled+{label}", {**kw, **ref, **matched}) for n, kw in delta] + \
+                [(f"{n}+matched-scaled", {**kw, **matched}) for n, kw in delta] if matched else []
+            return first + [(f"{n}+{label}", {**kw, **ref}) for n, kw in delta] + plain + \
                 [(f"{n}+{label}", {**kw, **ref}) for n, kw in std]
         ref = {"center": d.hinf_center_slack}
         label = f"center({d.hinf_center_slack:g})"
-        return plain[:1] + [(f"{n}+{label}", {**kw, **ref}) for n, kw in delta] + plain[1:] + \
+        first = [(f"{n}+matched-scaled", {**kw, **matched}) for n, kw in delta] if matched else []
+        return first + plain[:1] + [(f"{n}+{label}", {**kw, **ref}) for n, kw in delta] + plain[1:] + \
             [(f"{n}+{label}", {**kw, **ref}) for n, kw in std]
     if problem == "output_feedback" and d.recondition:
         ref = {"recondition": True, "recondition_slack": d.recondition_slack}
@@ -236,12 +258,17 @@ def _solve(problem: str, kind: str, a: float, plant: GeneralizedPlant, d: Design
         "reference": syn.synthesize_state_feedback, "output_feedback": syn.synthesize_output_feedback,
         "filter": syn.synthesize_filter}
     fn = synthesizers[problem]
-    scaling = ("kalman" if problem == "filter" else "h2") if d.scaling else None
+    default_scaling = ("kalman" if problem == "filter" else "h2") if d.scaling else None
     rejected: list[str] = []
     t0 = time.perf_counter()
     for label, kw in _attempts(problem, kind, d, Ts):
+        kw = dict(kw)
+        scaling: Any = kw.pop("scaling", default_scaling)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # cvxpy "may be inaccurate": judged below instead
+            if scaling == "matched":
+                from rtctrl.aniso.synthesis import matched_scaling
+                scaling = matched_scaling(plant, a, problem == "output_feedback")
             res = fn(plant, a, solver=d.solver, eps=d.eps, scaling=scaling, rtol=d.rtol, **kw)
         gap = res.relative_gap
         if res.ok and (res.status == "optimal" or not d.require_optimal) and abs(gap) <= d.rtol:
@@ -255,9 +282,9 @@ def _solve(problem: str, kind: str, a: float, plant: GeneralizedPlant, d: Design
         why = res.message if not res.ok else (
             f"status {res.status!r}" if res.status != "optimal" and d.require_optimal
             else f"gamma/achieved - 1 = {gap:.2e}")
-        rejected.append(f"{label}: {why}")
-    raise DesignError(f"{kind} {problem} design failed in every formulation:\n  " + "\n  ".join(rejected),
-                      status="failed")
+        rejected.append(f"{label}: {' '.join(str(why).split())}")
+    raise DesignError(f"design {kind} {problem} failed at Ts = {Ts:g} s in every formulation: "
+                      + "; ".join(rejected), status="failed")
 
 
 def _filter_weight(plant: GeneralizedPlant, kf: KalmanFilter, estimated: str) -> np.ndarray:
@@ -267,9 +294,14 @@ def _filter_weight(plant: GeneralizedPlant, kf: KalmanFilter, estimated: str) ->
     return np.ones(plant.p_e)
 
 
-def design_all(settings: DesignConfig, plant: GeneralizedPlant, progress: Progress = None) -> RobotDesigns:
-    """Solve every design of ``plant`` (from :func:`robot_plant`, sample period ``plant.dt``) with
-    ``settings`` (no cache). Raises :class:`DesignError` if one cannot be certified.
+def design_all(settings: DesignConfig, plant: GeneralizedPlant, progress: Progress = None,
+               needed: Iterable[tuple[str, str]] | None = None,
+               have: RobotDesigns | None = None) -> RobotDesigns:
+    """Solve the designs ``needed`` ((kind, problem) pairs; None = all of :data:`ALL`) of
+    ``plant`` (from :func:`robot_plant`, sample period ``plant.dt``) with ``settings`` (no
+    cache); entries of ``have`` (same key) are kept and not solved again. Raises
+    :class:`DesignError` (one line naming the design and the period) if a needed one cannot
+    be certified.
 
     BLAS is limited to one thread meanwhile: the matrices are tiny, and waking
     OpenBLAS threads costs ~1 ms per call on a loaded 2-core machine (measured:
@@ -277,11 +309,22 @@ def design_all(settings: DesignConfig, plant: GeneralizedPlant, progress: Progre
     """
     from threadpoolctl import threadpool_limits
 
+    want = _needed(needed)
     with threadpool_limits(1):
-        return _design_all(settings, plant, progress)
+        return _design_all(settings, plant, progress, want, have)
 
 
-def _design_all(d: DesignConfig, plant: GeneralizedPlant, progress: Progress) -> RobotDesigns:
+def _needed(needed: Iterable[tuple[str, str]] | None) -> frozenset[tuple[str, str]]:
+    want = frozenset(ALL) if needed is None else frozenset((str(k), str(p)) for k, p in needed)
+    unknown = sorted(want - frozenset(ALL))
+    if unknown:
+        raise DesignError(f"unknown design(s) {unknown}: kinds are {KINDS}, problems {PROBLEMS}",
+                          status="failed")
+    return want
+
+
+def _design_all(d: DesignConfig, plant: GeneralizedPlant, progress: Progress,
+                want: frozenset[tuple[str, str]], have: RobotDesigns | None) -> RobotDesigns:
     from rtctrl.aniso.reference import dc_gain, reference_gain
 
     t0 = time.perf_counter()
@@ -291,24 +334,35 @@ def _design_all(d: DesignConfig, plant: GeneralizedPlant, progress: Progress) ->
     wgt = _filter_weight(plant, kf, d.estimated)
     plant_f = plant.replace(C_e=wgt[:, None] * plant.C_e, D_ew=wgt[:, None] * plant.D_ew,
                             D_eu=wgt[:, None] * plant.D_eu)
-    refs, ofs, flts = {}, {}, {}
-    for kind in KINDS:
+    refs: dict[str, ReferenceDesign] = dict(have.reference) if have is not None else {}
+    ofs: dict[str, OutputFeedbackDesign] = dict(have.output_feedback) if have is not None else {}
+    flts: dict[str, FilterDesign] = dict(have.filters) if have is not None else {}
+    done = have.covers() if have is not None else frozenset()
+    for kind, problem in ALL:
+        if (kind, problem) not in want or (kind, problem) in done:
+            continue
         a = {"h2": 0.0, "hinf": math.inf, "ha": float(d.a)}[kind]
-        sf, rec = _solve("reference", kind, a, plant, d, Ts, progress)
-        K_r = reference_gain(plant.A, plant.B_u, C_y, sf.K)
-        refs[kind] = ReferenceDesign(sf.K, K_r, dc_gain(plant.A, plant.B_u, C_y, sf.K) @ K_r, rec)
-        of, rec = _solve("output_feedback", kind, a, plant, d, Ts, progress)
-        ofs[kind] = OutputFeedbackDesign(of.A_c, of.B_c, of.C_c, of.D_c, rec)
-        fl, rec = _solve("filter", kind, a, plant_f, d, Ts, progress)
-        flts[kind] = FilterDesign(fl.H, fl.G / wgt[:, None], rec)
+        if problem == "reference":
+            sf, rec = _solve("reference", kind, a, plant, d, Ts, progress)
+            K_r = reference_gain(plant.A, plant.B_u, C_y, sf.K)
+            refs[kind] = ReferenceDesign(sf.K, K_r, dc_gain(plant.A, plant.B_u, C_y, sf.K) @ K_r, rec)
+        elif problem == "output_feedback":
+            of, rec = _solve("output_feedback", kind, a, plant, d, Ts, progress)
+            ofs[kind] = OutputFeedbackDesign(of.A_c, of.B_c, of.C_c, of.D_c, rec)
+        else:
+            fl, rec = _solve("filter", kind, a, plant_f, d, Ts, progress)
+            flts[kind] = FilterDesign(fl.H, fl.G / wgt[:, None], rec)
+    spent = time.perf_counter() - t0 + (have.design_time if have is not None else 0.0)
     return RobotDesigns(Ts=Ts, x_op=np.asarray(d.operating_point, float), a=float(d.a), plant=plant,
                         kalman=kf, reference=refs, output_feedback=ofs, filters=flts,
-                        key=design_key(d, plant), design_time=time.perf_counter() - t0,
-                        settings=_settings(d, Ts))
+                        key=design_key(d, plant), design_time=spent, settings=_settings(d, Ts))
 
 
 # ------------------------------------------------------------------ cache (de)serialisation
 _REC_FIELDS = [f.name for f in dataclasses.fields(ProblemRecord)]
+#: The stored arrays of each problem (``<kind>/<name>``).
+_ARRAYS = {"reference": ("K_x", "K_r", "dc_gain"), "output_feedback": ("A_c", "B_c", "C_c", "D_c"),
+           "filter": ("H", "G")}
 
 
 def _to_cache(dz: RobotDesigns) -> tuple[dict[str, np.ndarray], dict]:
@@ -316,17 +370,15 @@ def _to_cache(dz: RobotDesigns) -> tuple[dict[str, np.ndarray], dict]:
                                      "kalman/W_y": dz.kalman.W_y}
     if dz.kalman.G is not None:
         arrays["kalman/G"] = dz.kalman.G
+    for problem, table in dz._tables().items():
+        for kind, entry in table.items():
+            arrays.update({f"{kind}/{name}": getattr(entry, name) for name in _ARRAYS[problem]})
     records = []
-    for kind in KINDS:
-        r, o, f = dz.reference[kind], dz.output_feedback[kind], dz.filters[kind]
-        arrays.update({f"{kind}/K_x": r.K_x, f"{kind}/K_r": r.K_r, f"{kind}/dc_gain": r.dc_gain,
-                       f"{kind}/A_c": o.A_c, f"{kind}/B_c": o.B_c, f"{kind}/C_c": o.C_c,
-                       f"{kind}/D_c": o.D_c, f"{kind}/H": f.H, f"{kind}/G": f.G})
-        for rec in (r.record, o.record, f.record):
-            row = dataclasses.asdict(rec)
-            row["a"] = "inf" if math.isinf(rec.a) else rec.a
-            row["rejected"] = list(rec.rejected)
-            records.append(row)
+    for rec in dz.records():
+        row = dataclasses.asdict(rec)
+        row["a"] = "inf" if math.isinf(rec.a) else rec.a
+        row["rejected"] = list(rec.rejected)
+        records.append(row)
     meta = {"format": CACHE_FORMAT, "Ts": dz.Ts, "x_op": dz.x_op.tolist(), "a": dz.a,
             "design_time": dz.design_time, "settings": dz.settings, "records": records}
     return arrays, meta
@@ -343,14 +395,17 @@ def _from_cache(arrays: dict[str, np.ndarray], meta: dict, plant: GeneralizedPla
             row["a"] = math.inf if row["a"] == "inf" else float(row["a"])
             row["rejected"] = tuple(row["rejected"])
             recs[(row["kind"], row["problem"])] = ProblemRecord(**{k: row[k] for k in _REC_FIELDS})
+        names = {f"{k}/{n}" for k, p in recs for n in _ARRAYS[p]}
+        if set(arrays) - {f"kalman/{n}" for n in ("H", "G", "Sigma", "W_y")} != names:
+            raise cache.CacheError(f"{path}: its arrays do not match its records")
         kf = KalmanFilter(arrays["kalman/H"], arrays.get("kalman/G"), arrays["kalman/Sigma"],
                           arrays["kalman/W_y"])
         g = lambda kind, name: arrays[f"{kind}/{name}"]  # noqa: E731
-        refs = {k: ReferenceDesign(g(k, "K_x"), g(k, "K_r"), g(k, "dc_gain"), recs[(k, "reference")])
-                for k in KINDS}
-        ofs = {k: OutputFeedbackDesign(g(k, "A_c"), g(k, "B_c"), g(k, "C_c"), g(k, "D_c"),
-                                       recs[(k, "output_feedback")]) for k in KINDS}
-        flts = {k: FilterDesign(g(k, "H"), g(k, "G"), recs[(k, "filter")]) for k in KINDS}
+        refs = {k: ReferenceDesign(g(k, "K_x"), g(k, "K_r"), g(k, "dc_gain"), recs[(k, p)])
+                for k, p in recs if p == "reference"}
+        ofs = {k: OutputFeedbackDesign(g(k, "A_c"), g(k, "B_c"), g(k, "C_c"), g(k, "D_c"), recs[(k, p)])
+               for k, p in recs if p == "output_feedback"}
+        flts = {k: FilterDesign(g(k, "H"), g(k, "G"), recs[(k, p)]) for k, p in recs if p == "filter"}
         return RobotDesigns(Ts=float(meta["Ts"]), x_op=np.asarray(meta["x_op"], float),
                             a=float(meta["a"]), plant=plant, kalman=kf, reference=refs,
                             output_feedback=ofs, filters=flts, key=key, path=path, from_cache=True,
@@ -360,16 +415,18 @@ def _from_cache(arrays: dict[str, np.ndarray], meta: dict, plant: GeneralizedPla
 
 
 def load_or_design(settings: DesignConfig, plant: GeneralizedPlant, progress: Progress = None, *,
-                   force: bool = False) -> RobotDesigns:
-    """The designs of ``plant`` (from :func:`robot_plant`) with ``settings``: from the cache if a
-    matching entry exists, else solved (and stored).
+                   force: bool = False, needed: Iterable[tuple[str, str]] | None = None) -> RobotDesigns:
+    """The designs ``needed`` ((kind, problem) pairs, None = all) of ``plant`` (from
+    :func:`robot_plant`) with ``settings``: from the cache if its entry holds them, else the
+    missing ones solved (the cached ones kept) and the union stored.
 
     ``progress(msg)`` receives one line per step (None = silent; cache problems
-    then become a :class:`DesignCacheWarning`). ``force`` recomputes and
-    overwrites. With ``settings.cache`` false nothing is read or written.
+    then become a :class:`DesignCacheWarning`). ``force`` recomputes the needed ones and
+    overwrites the entry. With ``settings.cache`` false nothing is read or written.
     """
     d = settings
     key = design_key(d, plant)
+    want = _needed(needed)
 
     def note(msg: str) -> None:
         if progress:
@@ -377,14 +434,18 @@ def load_or_design(settings: DesignConfig, plant: GeneralizedPlant, progress: Pr
         else:
             warnings.warn(msg, DesignCacheWarning, stacklevel=3)
 
+    have = None
     if d.cache and not force:
         try:
             arrays, meta = cache.load(d.cache_dir, key)
             path = str(cache.paths(d.cache_dir, key)[0])
-            out = _from_cache(arrays, meta, plant, key, path)
+            have = _from_cache(arrays, meta, plant, key, path)
+            if want <= have.covers():
+                if progress:
+                    progress(f"design cache: using {path} (no solve)")
+                return have
             if progress:
-                progress(f"design cache: using {path} (no solve)")
-            return out
+                progress(f"design cache: {path} lacks {_names(want - have.covers())}; solving those")
         except cache.CacheError as exc:
             if str(exc).startswith("no cached design"):
                 if progress:
@@ -392,8 +453,9 @@ def load_or_design(settings: DesignConfig, plant: GeneralizedPlant, progress: Pr
             else:
                 note(f"design cache unusable: {exc}; recomputing")
     if progress:
-        progress(f"designing at x* = {list(d.operating_point)}, Ts = {_period(plant):g} s, a = {d.a:g}")
-    out = design_all(d, plant, progress)
+        progress(f"designing {_names(want)} at x* = {list(d.operating_point)}, Ts = {_period(plant):g} s, "
+                 f"a = {d.a:g}")
+    out = design_all(d, plant, progress, want, have)
     if not d.cache:
         return out
     arrays, meta = _to_cache(out)
@@ -404,4 +466,12 @@ def load_or_design(settings: DesignConfig, plant: GeneralizedPlant, progress: Pr
         return out
     if progress:
         progress(f"design cache: stored {path} ({out.design_time:.2f} s of design)")
-    return dataclasses.replace(out, path=path)
+    return dataclasses.replace(out, path=path, from_cache=False)
+
+
+def _names(pairs: Iterable[tuple[str, str]]) -> str:
+    """'ha reference, ha filter' in the order of :data:`ALL` (all nine: 'every design')."""
+    chosen = set(pairs)
+    if chosen == set(ALL):
+        return "every design"
+    return ", ".join(f"{k} {p}" for k, p in ALL if (k, p) in chosen)

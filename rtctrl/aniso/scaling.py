@@ -16,6 +16,15 @@ and transform the gains back. State, input and measurement scalings do not
 change any norm of the closed loop; s_z and s_e multiply it (γ = γ̃/s_z).
 w is never scaled: the anisotropy of w is not invariant under non-orthogonal
 transformations.
+
+s_z sets the scaled optimum γ̃ = s_z γ. The H2 choice s_z = 1/|||T_LQR|||₀ puts the H2
+optimum near 1, but the H∞ optima far above it, and further the shorter the period: output
+feedback 19x (Ts = 2 ms) to 27x (1 ms), state feedback 8.7x (1 ms) to 17.5x (0.25 ms).
+There Clarabel stops on "insufficient progress" (output feedback at 1 ms, state feedback at
+0.25 ms) or returns an unstable controller. :func:`rtctrl.aniso.synthesis.matched_scaling` takes s_z from the LQR
+(state feedback) or LQG (output feedback) loop's criterion at the design's own level, an
+upper bound of the optimum (γ̃ = 0.64 and 0.59 at 0.25–10 ms): the H∞ designs then pass
+at every period tried.
 """
 from __future__ import annotations
 

@@ -34,7 +34,8 @@ from rtctrl.aniso.lmi import USABLE, kind_of, val
 from rtctrl.aniso.norms import aniso_norm, h2_norm, hinf_norm
 from rtctrl.aniso.scaling import (Scaling, h2_scaling, identity_scaling, kalman_scaling,
                                   scale_plant)
-from rtctrl.aniso.statespace import GeneralizedPlant, StateSpace, spectral_radius
+from rtctrl.aniso.classical import kalman, lqr
+from rtctrl.aniso.statespace import GeneralizedPlant, StateSpace, require_stable, spectral_radius
 
 DEFAULT_SOLVER = "CLARABEL"
 
@@ -279,6 +280,30 @@ def output_feedback_closed_loop(plant: GeneralizedPlant, A_c, B_c, C_c, D_c) -> 
     Ccl = np.hstack([Cz + Dzu @ D_c @ Cy, Dzu @ C_c])
     Dcl = Dzw + Dzu @ D_c @ Dyw
     return StateSpace(Acl, Bcl, Ccl, Dcl, dt=plant.dt)
+
+
+def matched_scaling(plant: GeneralizedPlant, a: float, output_feedback: bool) -> Scaling:
+    """:func:`~rtctrl.aniso.scaling.h2_scaling`'s T_x, S_u, S_y with s_z = 1/criterion(T_ref, a), the scale matched
+    to the design's own level ``a`` (used for H∞, where the H2 scale is far off).
+
+    T_ref is a stabilising controller whose criterion at level ``a`` (‖·‖₂/√m_w, |||·|||_a or
+    ‖·‖∞) bounds the optimum from above, so the scaled optimum is at most 1: the LQR loop
+    u = K_l x for state feedback, the observer-based LQG loop ξ⁺ = (A + B_uK_l − HC_y)ξ + Hy,
+    u = K_lξ (H the Kalman predictor gain) for ``output_feedback``. See :mod:`rtctrl.aniso.scaling`.
+    """
+    base = h2_scaling(plant)
+    K, _ = lqr(plant)
+    if output_feedback:
+        H = kalman(plant).H
+        C_y, _ = plant.measurement("matched_scaling")
+        cl = output_feedback_closed_loop(plant, plant.A + plant.B_u @ K - H @ C_y, H, K,
+                                         np.zeros((plant.m_u, plant.p_y)))
+    else:
+        cl = StateSpace(plant.A + plant.B_u @ K, plant.B_w, plant.C_z + plant.D_zu @ K, plant.D_zw,
+                        dt=plant.dt)
+    require_stable(cl.A, "reference loop of the matched scaling")
+    g = criterion(cl, a)
+    return Scaling(base.T_x, base.S_u, base.S_y, s_z=1.0 / g if g > 0 else base.s_z)
 
 
 def _of_problem(sp: GeneralizedPlant, a: float, eps: float, delta: float | None, margin=None):

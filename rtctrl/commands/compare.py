@@ -24,6 +24,8 @@ if TYPE_CHECKING:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from rtctrl.commands.plot import dpi_value
+
     p.add_argument("--out", metavar="DIR", required=True, help="output folder (created if missing)")
     p.add_argument("--kinds", metavar="K1,K2", default=None,
                    help="comma-separated controller kinds (default: all seven of the paper)")
@@ -36,7 +38,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="search the tuned-MPC weights first (calibration run, other seed) and use them")
     p.add_argument("--tradeoff", action="store_true",
                    help="also sweep the MPC's q_u and the proposed law's q_du: tradeoff.csv, tradeoff.png")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--no-progress", action="store_true",
+                   help="no progress bar on stderr (it is drawn only when stderr is a terminal)")
+    p.add_argument("--dpi", type=dpi_value, default=None, metavar="N",
+                   help="resolution of the PNG figures, dots per inch (default 80)")
 
 
 def _kinds(text: str | None) -> tuple[str, ...]:
@@ -79,7 +84,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         print(res.yaml_snippet())
     runs = run_comparison(ccfg, kinds, design=design, duration=args.duration, progress=not args.no_progress)
     sweep = tradeoff(ccfg, design, duration=args.duration, progress=not args.no_progress) if args.tradeoff else None
-    paths = write_outputs(out, ccfg, runs, sweep=sweep, extra_info=info)
+    paths = write_outputs(out, ccfg, runs, sweep=sweep, extra_info=info, dpi=args.dpi)
     print(markdown({r.kind: r.metrics for r in runs}, phases=("all",)))
     print(f"wrote {len(paths)} files to {out}/: " + ", ".join(p.name for p in paths))
     stopped = [r for r in runs if r.reason == "safety"]

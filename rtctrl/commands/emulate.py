@@ -34,10 +34,20 @@ with the loopback up and a multicast route on it (as root)::
 the sleep.) ``socketcan`` on a ``vcan`` interface works too. ``virtual`` is
 refused: python-can's virtual bus does not leave its process (use
 ``drives.emulate: inline | thread`` for that).
+
+Timing: the drives are served by the main thread, the only thread of the process
+once they serve (no other thread contends for the GIL when a deadline is due; the
+reactions are printed when no timer is due within a millisecond), with SCHED_FIFO
+(``--sched-fifo``) if asked; and the objects built at start-up are frozen out of the
+garbage collector (``gc.freeze``), so that the collections while serving scan only what
+was allocated since (~0.1 ms instead of 1-30 ms for the older generations). With the
+receive timestamps of :mod:`sim_hw.emulated402`, a drive reacts within
+``drives.command_timeout`` + a fraction of a millisecond of its last frame on the bus.
 """
 from __future__ import annotations
 
 import argparse
+import gc
 import signal
 import sys
 import threading
@@ -97,13 +107,15 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     from drivers.canopen402.setup import multicast_source
     from rtctrl.assembly import Assembly
-    from sim_hw.emulated402 import from_config
+    from sim_hw.emulated402 import check_priority, from_config, set_realtime
 
     on_start()                      # (again: run() may be called without the CLI)
     check(cfg)
     priority = int(getattr(args, "sched_fifo", 0))
-    if not 0 <= priority <= 99:
-        raise ConfigError("--sched-fifo", f"priority must be 1..99 (0 = off), got {priority}")
+    try:
+        check_priority(priority)
+    except DriveError as exc:
+        raise ConfigError("--sched-fifo", str(exc)) from None
     d = cfg.drives
     if d.interface == "udp_multicast":
         source = multicast_source(d.channel)
@@ -123,15 +135,20 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                 "in a private network namespace)" if d.interface == "udp_multicast" else "")
         raise DriveError(f"cannot open CAN bus drives.interface={d.interface} drives.channel={d.channel}: "
                          f"{exc}{hint}") from None
+    seen = [0]
+
+    def report() -> None:
+        seen[0] = _report(emu, seen[0])
+
     try:
-        emu.start(priority)
+        set_realtime(priority)      # this (main) thread serves the drives
+        gc.collect()
+        gc.freeze()                 # start-up objects out of the collector's generations (module docstring)
         if priority:
             print(f"rtctrl emulate: serving with SCHED_FIFO priority {priority}", flush=True)
         print(f"rtctrl emulate: {len(emu.nodes)} drives on {d.interface}:{d.channel} ready", flush=True)
-        seen = 0
-        while not _STOP.wait(0.05):
-            seen = _report(emu, seen)
-        _report(emu, seen)
+        emu.serve(_STOP, idle=report)
+        report()
     finally:
         emu.close()
     reason = _REASON[-1] if _REASON else "stopped"

@@ -12,7 +12,19 @@ if TYPE_CHECKING:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", metavar="FILE", help="the MCAP recording")
     p.add_argument("--out", "-o", metavar="PNG", default=None, help="output image (default: FILE with .png)")
-    p.add_argument("--dpi", type=int, default=110, help="image resolution (dots per inch)")
+    p.add_argument("--dpi", type=dpi_value, default=110, metavar="N",
+                   help="image resolution, dots per inch (default 110)")
+
+
+def dpi_value(text: str) -> int:
+    """A ``--dpi`` value of the figure-writing commands: an integer 10..1200."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if not 10 <= value <= 1200:
+        raise argparse.ArgumentTypeError(f"must be 10..1200, got {value}")
+    return value
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:

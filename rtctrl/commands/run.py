@@ -44,6 +44,11 @@ stop was not cleared by ``fault_reset`` before it.
 The final drive states (set state, statuswords, measured torques) are
 printed in the summary and written with everything else to
 ``--summary-json FILE``.
+
+Under a service manager (``NOTIFY_SOCKET`` set, e.g. ``deploy/rtctrl.service``, Type=notify) the
+daemon speaks sd_notify (:mod:`rtctrl.notify`): ``READY=1`` once the drives are enabled,
+``WATCHDOG=1`` from the loop's progress (at least every ``WATCHDOG_USEC / 2``; a stuck loop stops
+the pings), ``STATUS=`` lines, ``STOPPING=1`` when the run ends.
 """
 from __future__ import annotations
 
@@ -57,6 +62,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rtctrl.loop.runner import StopRequest
+from rtctrl.notify import Notifier
 
 if TYPE_CHECKING:
     from rtctrl.aniso.robot_design import RobotDesigns
@@ -107,6 +113,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         cfg = with_value(cfg, "loop.duration", args.duration, "--duration")
     stop = _STOP
     on_start()                     # (again: run() may be called without the CLI)
+    notifier = _notifier(cfg)      # a bad WATCHDOG_USEC is a config error, before anything starts
     sidecar = record_path = drives = None
     try:
         parts = Assembly(cfg)
@@ -125,13 +132,19 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         def enabled(certificate: dict[str, Any] | None) -> None:
             verdict = f" ({certificate['verdict']})" if certificate is not None else ""
             print(f"rtctrl run: drives enabled{verdict}: loop running", flush=True)
+            if notifier is not None:
+                _notify_ready(notifier, f"drives enabled{verdict}: loop running")
 
         log = EventLog()
         sinks: list[RecordSink] = [log] if sidecar is None else [log, sidecar.sink]
+        if notifier is not None:
+            sinks.append(notifier)     # the watchdog pings come from the cycles themselves
         result = parts.run(clock=MonotonicClock(cfg.loop.spin), drives=drives, controller=controller,
                            sinks=sinks, stop=stop, commands=sidecar if cfg.telemetry.commands else None,
                            on_enabled=enabled)
     finally:
+        if notifier is not None:   # the manager stops watching: the drives are being stopped
+            notifier.stopping("stopping: drives being disabled")
         if drives is not None:
             drives.shutdown()
         side = sidecar.stop() if sidecar is not None else None
@@ -142,6 +155,11 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
                    final_after_shutdown=drives.state.name, sidecar=side,
                    record=str(record_path) if record_path is not None else None)
     print(_format(summary))
+    if notifier is not None:
+        st = summary["stats"]
+        notifier.status(f"{_REASON[result.reason].lower()} after {summary['cycles']} cycles, {st['misses']} "
+                        f"deadline misses, {st['skipped']} skipped")
+        notifier.shutdown()
     if args.summary_json is not None:
         args.summary_json.write_text(json.dumps(summary, indent=1, default=str))
     if result.reason == "safety":
@@ -157,11 +175,31 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     return 0
 
 
+def _notifier(cfg: Config) -> Notifier | None:
+    """The sd_notify client when a service manager asked for one (``NOTIFY_SOCKET``). Its watchdog
+    must outlast the stalls the loop itself rides out (up to ``loop.max_command_age``) by a ping
+    spacing (half the watchdog): else a stall that is no fault would get the daemon killed."""
+    from rtctrl.errors import ConfigError
+
+    notifier = Notifier.from_environ()
+    if notifier is not None and notifier.watchdog is not None and notifier.watchdog <= 2 * cfg.loop.max_command_age:
+        raise ConfigError("WatchdogSec", f"{notifier.watchdog:g} s (WATCHDOG_USEC) must be more than twice "
+                          f"loop.max_command_age ({cfg.loop.max_command_age:g} s): raise WatchdogSec in the unit")
+    return notifier
+
+
+def _notify_ready(notifier: Notifier, status: str) -> None:
+    """``READY=1``; a manager that does not take it gets one warning (the daemon runs on)."""
+    if not notifier.ready(status):
+        print(f"rtctrl: warning: sd_notify READY=1 not delivered ({notifier.last_error}); "
+              "running without service-manager notification", file=sys.stderr, flush=True)
+
+
 def _start_sidecar(args: argparse.Namespace, cfg: Config, controller: Controller,
                    design: RobotDesigns | None) -> tuple[Sidecar | None, Path | None]:
     """Start the recording / telemetry process when either is wanted (not RT): (sidecar or None, file)."""
     record = args.record is not None or cfg.recording.enabled
-    if not record and not cfg.telemetry.enabled:
+    if not record and not cfg.telemetry.enabled and not cfg.foxglove.enabled:
         return None, None
     from rtctrl.errors import ConfigError
     from rtctrl.recording import host_info, recording_path
@@ -179,8 +217,17 @@ def _start_sidecar(args: argparse.Namespace, cfg: Config, controller: Controller
     if design is not None:
         info["design"] = design_info(design)
     info["host"] = host_info()        # of this, the loop's, process (the sidecar runs niced, elsewhere)
+    scene = None                      # the robot scene's geometry, from the model (telemetry cannot import it)
+    if cfg.foxglove.enabled or (record and cfg.recording.scene_rate > 0):
+        from rtctrl.model.kinematics import Kinematics
+        from rtctrl.model.trajectory import Reference
+        from rtctrl.telemetry.scene import SceneGeometry
+
+        scene = SceneGeometry(Kinematics(cfg.robot), Reference(cfg.trajectory).path_points(),
+                              cfg.robot.workspace_half)
     sidecar = Sidecar(cfg.telemetry, cfg.recording, record_path=path, config_doc=cfg.to_dict(), run_info=info,
-                      hist_bin=cfg.loop.hist_bin, hist_max=cfg.loop.hist_max, loop_cpu=cfg.loop.realtime.cpu)
+                      hist_bin=cfg.loop.hist_bin, hist_max=cfg.loop.hist_max, loop_cpu=cfg.loop.realtime.cpu,
+                      foxglove=cfg.foxglove, scene=scene)
     sidecar.start()
     return sidecar, path
 

@@ -12,6 +12,7 @@ computed-torque placeholder with minimum-norm torque distribution.
 from __future__ import annotations
 
 import argparse
+import time
 
 from rtctrl.config import Config
 
@@ -30,6 +31,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     if args.duration is not None:
         cfg = with_value(cfg, "loop.duration", args.duration, "--duration")
+    # the plant's modules are imported before the timed run: a one-off start-up cost (scipy.signal
+    # alone takes 0.5-1.3 s), not the speed of the simulation; printed on its own line
+    t0 = time.perf_counter()
+    import rtctrl.model.disturbance  # noqa: F401
+    import sim_hw.plant  # noqa: F401
+    startup = time.perf_counter() - t0
     out = run_controller(cfg)    # designs from the cache, or solved now
     Ts = cfg.loop.period
     cycles = len(out.records)
@@ -37,7 +44,8 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
           f"{cycles} cycles, disturbance {'on' if cfg.disturbance.enabled else 'off'}: {out.reason}")
     print("\n".join(format_table(out.metrics)))
     print("  (true tracking error p - r of the plant's tool position; torques in N m)")
-    print(f"  wall time {out.wall:.2f} s = {cycles * Ts / out.wall:.1f}x real time")
+    print(f"  wall time {out.wall:.2f} s = {cycles * Ts / out.wall:.1f}x real time "
+          f"(before it, {startup:.2f} s importing the plant's modules)")
     if out.reason == "safety":
         print(f"  safety stop: {out.safety_text}")
         return 3

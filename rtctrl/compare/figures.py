@@ -11,8 +11,8 @@
                             sweeps of the MPC and of the proposed law (no counterpart).
 
 Figures are drawn on :class:`matplotlib.figure.Figure` with the Agg canvas (no
-pyplot state, no display); sizes and dpi keep each PNG well under 200 kB.
-Not RT-safe (offline only).
+pyplot state, no display); at the default :data:`DPI` each PNG stays well under 200 kB
+(``dpi=`` of every function: ``rtctrl compare --dpi``). Not RT-safe (offline only).
 """
 from __future__ import annotations
 
@@ -31,12 +31,13 @@ if TYPE_CHECKING:
 
     from rtctrl.model import Robot
 
-_DPI = 80
+#: Default resolution of the PNGs (dots per inch; the sizes are in inches).
+DPI = 80
 _WINDOW_COLOR = "#f4c7a1"
 
 
 def _new_figure(width: float, height: float) -> Figure:
-    fig = Figure(figsize=(width, height), dpi=_DPI, layout="constrained")
+    fig = Figure(figsize=(width, height), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     return fig
 
@@ -56,6 +57,7 @@ def plot_run(
     position: np.ndarray | None = None,
     torque_limit: float | None = None,
     title: str = "",
+    dpi: float = DPI,
 ) -> None:
     """Errors e = p - r of x and y (mm) and torques u1..u4 (N m) over time (s).
 
@@ -89,7 +91,7 @@ def plot_run(
         ax.grid(True, lw=0.3)
         ax.tick_params(labelsize=8)
     fig.suptitle(title or kind, fontsize=10)
-    fig.savefig(path)
+    fig.savefig(path, dpi=dpi)
 
 
 def plot_workspace(
@@ -99,6 +101,7 @@ def plot_workspace(
     paths: Mapping[str, np.ndarray],
     *,
     poses: Sequence[np.ndarray] | None = None,
+    dpi: float = DPI,
 ) -> None:
     """Reference 'S' (n, 2) m, tool paths {kind: (n, 2)} (sampled with the reference) and the
     robot's wireframe; the paths' deviations from the reference are magnified to be visible.
@@ -124,6 +127,8 @@ def plot_workspace(
     ax_all.add_patch(_square(w))
     ax_all.plot(reference[:, 0], reference[:, 1], color="C1", lw=1.5, label="reference 'S'")
     ax_all.set_aspect("equal")
+    ax_all.set_xlabel("x [m]")
+    ax_all.set_ylabel("y [m]")
     ax_all.set_title("wireframe robot model, 'S' trajectory", fontsize=9)
     ax_all.legend(fontsize=7, loc="upper right")
     ax_zoom.plot(reference[:, 0] * 1e3, reference[:, 1] * 1e3, color="k", lw=1.0, ls="--",
@@ -133,14 +138,14 @@ def plot_workspace(
         shown = reference + gain * (xy - reference)
         ax_zoom.plot(shown[:, 0] * 1e3, shown[:, 1] * 1e3, lw=0.7, color=f"C{n}", label=kind)
     ax_zoom.set_aspect("equal")
-    ax_zoom.set_xlabel("x [mm]")
-    ax_zoom.set_ylabel("y [mm]")
+    ax_zoom.set_xlabel("x [mm] (deviation magnified)")
+    ax_zoom.set_ylabel("y [mm] (deviation magnified)")
     ax_zoom.set_title(f"tool paths, deviation from the reference magnified x{gain:g}", fontsize=9)
     ax_zoom.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5))
     for ax in (ax_all, ax_zoom):
         ax.grid(True, lw=0.3)
         ax.tick_params(labelsize=8)
-    fig.savefig(path)
+    fig.savefig(path, dpi=dpi)
 
 
 def _magnification(max_dev: float, shown: float = 0.012) -> float:
@@ -160,25 +165,33 @@ def _square(half: float) -> Rectangle:
 
 
 def plot_disturbance(path: Path, w: np.ndarray, period: float,
-                     window: tuple[float, float] | None) -> None:
-    """The disturbance channels w (K, 4) = [w_a (2); w_y (2)] (unit variance when calm) over time."""
+                     window: tuple[float, float] | None, *, sigma_a: float, sigma_y: float,
+                     dpi: float = DPI) -> None:
+    """The disturbance w (K, 4) = [w_a (2); w_y (2)] (unit variance when calm) over time, in the
+    plant's units: the acceleration disturbance sigma_a w_a (m/s^2, the plant's force per unit
+    mass) and the position measurement noise sigma_y w_y (shown in mm)."""
     t = np.arange(len(w)) * period
-    fig = _new_figure(8.0, 4.2)
-    axes = fig.subplots(2, 2, sharex=True, sharey=True)
-    names = ("w_a,x (force)", "w_a,y (force)", "w_y,x (measurement)", "w_y,y (measurement)")
+    fig = _new_figure(8.0, 4.6)
+    axes = fig.subplots(2, 2, sharex=True, sharey="row")
+    scale = (sigma_a, sigma_a, sigma_y * 1e3, sigma_y * 1e3)
+    names = ("acceleration x [m/s²]", "acceleration y [m/s²]", "meas. noise x [mm]", "meas. noise y [mm]")
+    titles = ("σ_a w_a,x (force / mass)", "σ_a w_a,y (force / mass)", "σ_y w_y,x (position measurement)",
+              "σ_y w_y,y (position measurement)")
     for i, ax in enumerate(axes.flat):
         _shade(ax, window)
-        ax.plot(t, w[:, i], lw=0.4, color=f"C{i}")
+        ax.plot(t, w[:, i] * scale[i], lw=0.4, color=f"C{i}")
         ax.set_ylabel(names[i], fontsize=8)
+        ax.set_title(titles[i], fontsize=8)
         ax.grid(True, lw=0.3)
         ax.tick_params(labelsize=8)
     for ax in axes[1]:
         ax.set_xlabel("t [s]")
-    fig.suptitle("disturbance signals w_k (shaded: artificial increase)", fontsize=10)
-    fig.savefig(path)
+    fig.suptitle(f"disturbance (σ_a = {sigma_a:g} m/s², σ_y = {sigma_y * 1e3:g} mm; shaded: artificial increase)",
+                 fontsize=10)
+    fig.savefig(path, dpi=dpi)
 
 
-def plot_summary(path: Path, rows: Mapping[str, Mapping[str, float]]) -> None:
+def plot_summary(path: Path, rows: Mapping[str, Mapping[str, float]], *, dpi: float = DPI) -> None:
     """Bars per controller {kind: metrics} of RMS error, RMS torque and RMS torque increment per phase."""
     kinds = list(rows)
     panels = (("e_norm_rms", "RMS tracking error |e| [mm]"), ("u_rms", "RMS torque [Nm]"),
@@ -198,11 +211,11 @@ def plot_summary(path: Path, rows: Mapping[str, Mapping[str, float]]) -> None:
         ax.grid(True, axis="y", lw=0.3)
         ax.tick_params(axis="y", labelsize=8)
     axes[0].legend(fontsize=7)
-    fig.savefig(path)
+    fig.savefig(path, dpi=dpi)
 
 
 def plot_tradeoff(path: Path, rows: Mapping[str, Mapping[str, float]],
-                  sweep: Sequence[Mapping[str, Any]]) -> None:
+                  sweep: Sequence[Mapping[str, Any]], *, dpi: float = DPI) -> None:
     """RMS error norm |e| (mm) against RMS torque and RMS torque increment (log-log).
 
     rows: {kind: metrics} of the comparison (one marker each); sweep: dicts with
@@ -231,4 +244,4 @@ def plot_tradeoff(path: Path, rows: Mapping[str, Mapping[str, float]],
         ax.tick_params(labelsize=8)
     axes[1].legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.suptitle("trade-off: tracking vs. effort and smoothness (lower left is better)", fontsize=10)
-    fig.savefig(path)
+    fig.savefig(path, dpi=dpi)

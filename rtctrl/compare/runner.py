@@ -66,43 +66,46 @@ class RunOutput:
 
 
 class ProgressBar:
-    """A one-line progress bar on ``stream`` (stderr) over ``total`` cycles of several runs."""
+    """A tqdm progress bar on ``stream`` (stderr) over ``total`` cycles of several runs, drawn only
+    when ``stream`` is a terminal: a redirected stderr (a log file, CI) gets no redraws."""
 
-    def __init__(self, total: int, stream: TextIO | None = None, width: int = 30) -> None:
-        self.total = max(1, int(total))
+    def __init__(self, total: int, stream: TextIO | None = None) -> None:
+        from tqdm import tqdm
+
         self.stream = sys.stderr if stream is None else stream
-        self.width = width
         self.done = 0
-        self.label = ""
-        self._t0 = time.perf_counter()
+        self.total = max(1, int(total))
+        self._bar = tqdm(total=self.total, file=self.stream, unit="cycle",
+                         desc="compare", dynamic_ncols=True, leave=True,
+                         disable=not _is_terminal(self.stream))
 
     def start(self, label: str) -> None:
         """Begin the next run (its name is shown next to the bar)."""
-        self.label = label
-        self._draw(self.done)
+        self._bar.set_postfix_str(label, refresh=True)
 
     def callback(self, base: int) -> Callable[[int, int], None]:
         """A ``progress(k, n)`` for :func:`rtctrl.loop.runner.run` whose cycle 0 is ``base`` overall."""
-        return lambda k, n: self._draw(base + k + 1)
+        return lambda k, n: self._to(base + k + 1)
 
     def finish_run(self, cycles: int) -> None:
         """Count one finished run of ``cycles`` cycles."""
         self.done += cycles
-        self._draw(self.done)
+        self._to(self.done)
 
     def close(self) -> None:
-        """End the line."""
-        self._draw(self.done)
-        self.stream.write("\n")
-        self.stream.flush()
+        """End the bar (its last state stays on the terminal)."""
+        self._bar.close()
 
-    def _draw(self, n: int) -> None:
-        frac = min(1.0, n / self.total)
-        filled = int(round(frac * self.width))
-        bar = "#" * filled + "." * (self.width - filled)
-        el = time.perf_counter() - self._t0
-        self.stream.write(f"\rcompare [{bar}] {100 * frac:5.1f} % {el:6.1f} s  {self.label:<20s}")
-        self.stream.flush()
+    def _to(self, n: int) -> None:
+        self._bar.update(min(n, self.total) - self._bar.n)
+
+
+def _is_terminal(stream: TextIO) -> bool:
+    isatty = getattr(stream, "isatty", None)
+    try:
+        return bool(isatty is not None and isatty())
+    except ValueError:                    # a closed stream
+        return False
 
 
 def with_mismatch(cfg: Config, mismatch: dict[str, float] | None = MISMATCH) -> Config:
@@ -260,18 +263,20 @@ def tradeoff(cfg: Config, design: RobotDesigns | None = None, *, q_u: Sequence[f
 
 def write_outputs(out_dir: Path, cfg: Config, runs: Sequence[RunOutput], *,
                   sweep: Sequence[dict[str, Any]] | None = None,
-                  extra_info: dict[str, Any] | None = None) -> list[Path]:
+                  extra_info: dict[str, Any] | None = None, dpi: float | None = None) -> list[Path]:
     """Write the table (metrics.csv, metrics.md), the figures and run_info.json into ``out_dir``.
 
     Figures: ``run_<kind>.png`` per controller (paper Figs. 2-5), ``workspace.png``
     (Fig. 6), ``disturbance.png`` (Fig. 7), ``summary.png`` (bars); with ``sweep``
-    (from :func:`tradeoff`) also ``tradeoff.csv`` and ``tradeoff.png``. Returns the paths.
+    (from :func:`tradeoff`) also ``tradeoff.csv`` and ``tradeoff.png``, at ``dpi`` (default
+    :data:`rtctrl.compare.figures.DPI`). Returns the paths.
     """
     from rtctrl.compare import figures, table
     from rtctrl.model.disturbance import DisturbanceGenerator
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    res = figures.DPI if dpi is None else dpi
     period = cfg.loop.period
     window = disturbance_window(cfg.disturbance)
     rows = {r.kind: r.metrics for r in runs}
@@ -285,26 +290,27 @@ def write_outputs(out_dir: Path, cfg: Config, runs: Sequence[RunOutput], *,
                  f"RMS torque {m['u_rms_all']:.3g} Nm, RMS increment {m['du_rms_all']:.3g} Nm")
         path = out_dir / f"run_{r.kind}.png"
         figures.plot_run(path, r.kind, r.records, period, window, position=r.position,
-                         torque_limit=u_lim, title=title)
+                         torque_limit=u_lim, title=title, dpi=res)
         written.append(path)
     ref = runs[0].records["r"]
     path = out_dir / "workspace.png"
-    figures.plot_workspace(path, assembly.Assembly(cfg).robot, ref, {r.kind: r.position for r in runs})
+    figures.plot_workspace(path, assembly.Assembly(cfg).robot, ref, {r.kind: r.position for r in runs}, dpi=res)
     written.append(path)
     n = len(runs[0].records)
     w = DisturbanceGenerator(cfg.disturbance, period).all(n)
     path = out_dir / "disturbance.png"
-    figures.plot_disturbance(path, w, period, window)
+    figures.plot_disturbance(path, w, period, window, sigma_a=cfg.disturbance.sigma_a,
+                             sigma_y=cfg.disturbance.sigma_y, dpi=res)
     written.append(path)
     path = out_dir / "summary.png"
-    figures.plot_summary(path, rows)
+    figures.plot_summary(path, rows, dpi=res)
     written.append(path)
     if sweep:
         path = out_dir / "tradeoff.csv"
         table.write_sweep_csv(path, sweep)
         written.append(path)
         path = out_dir / "tradeoff.png"
-        figures.plot_tradeoff(path, rows, sweep)
+        figures.plot_tradeoff(path, rows, sweep, dpi=res)
         written.append(path)
     info = {
         "kinds": [r.kind for r in runs],

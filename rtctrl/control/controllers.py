@@ -60,6 +60,7 @@ class EstimatingController(Controller):
         self.u_a = np.zeros(4)
         self.status = int(SolverStatus.NONE)
         self.sqrt_j = 0.0
+        self.k = 0                                  # this cycle's reference (deadline) index
         self._x0 = np.zeros(n)
 
     def reset(self, theta0: np.ndarray, t0: float) -> None:
@@ -74,6 +75,7 @@ class EstimatingController(Controller):
 
     def update(self, k: int, fb: Any, rec: Any) -> np.ndarray:
         est = self.estimator
+        self.k = k
         y = self.robot.fk(fb.angle)
         x = est.correct(y)
         self.robot.sdc_discrete_into(est.linearisation_point, self.Ts, self.A, self.B)
@@ -129,15 +131,37 @@ class ReferenceLawController(EstimatingController):
 class AnytimeSolve:
     """The anytime part of the MPC kinds: run the solve only when it fits before the deadline.
 
-    ``fallback`` is the design's static law u = K_x x̂ + K_r r, whose closed loop the offline
-    design certifies; it costs a few µs. The solve's duration is measured online
-    (:class:`~rtctrl.budget.TimeBudget`). With a simulated clock no time passes inside a
-    cycle, so the solve always runs (offline runs are deterministic).
+    When it does not fit (or fails) the cycle follows the last solved plan, shifted to now,
+    with the design's state feedback around it (:meth:`follow`)::
+
+        u_k = U_j + K_x (x̂_{k|k} − x̂_{k0+j|k0}),   j = k − k0 < N
+
+    where U = [u_{k0}; ..; u_{k0+N−1}] and the predicted states x̂_{k0+j|k0} come from the
+    plan's own model (A_{k0}, B_{k0}). The deviation from the plan then obeys
+    e_{k+1} = (A + B K_x) e_k, the closed loop the offline design certifies, and the plan
+    keeps the MPC's preview of the reference (the static law's K_r lags by mm). Past the
+    plan's horizon (or before any solve) the static law u = K_x x̂ + K_r r_k runs. Both cost
+    a few µs. The solve's duration is measured online (:class:`~rtctrl.budget.TimeBudget`).
+    With a simulated clock no time passes inside a cycle, so the solve always runs (offline
+    runs are deterministic).
     """
 
-    def __init__(self, fallback: ReferenceLaw | None) -> None:
+    def __init__(self, fallback: ReferenceLaw | None, n: int = 4, m: int = 4, N: int = 0) -> None:
         self.fallback = fallback
         self.budget = TimeBudget()
+        self.N, self.m = N, m
+        self._U = np.zeros(N * m)           # the last solved plan
+        self._A = np.zeros((n, n))          # its model
+        self._B = np.zeros((n, m))
+        self._xp = np.zeros(n)              # x̂_{k0+j|k0}, advanced lazily
+        self._t = np.zeros(n)
+        self._k0 = 0                        # deadline index of the plan's first move
+        self._j = -1                        # index of _xp in the plan; -1: no plan
+
+    def reset(self) -> None:
+        """Forget the plan and the measured durations. Not RT."""
+        self.budget.reset()
+        self._j = -1
 
     def fits(self, now: float, deadline: float) -> bool:
         """Whether a solve started at ``now`` ends by ``deadline`` (no fallback: always). RT-safe."""
@@ -150,14 +174,42 @@ class AnytimeSolve:
         """Account one solve's duration. RT-safe."""
         self.budget.observe(seconds)
 
+    def remember(self, k: int, x: np.ndarray, A: np.ndarray, B: np.ndarray, U: np.ndarray) -> None:
+        """Keep the plan U (Nm,) solved at deadline index ``k`` from x̂ (n,) with (A, B). RT-safe."""
+        if self.fallback is None:
+            return
+        np.copyto(self._U, U)
+        np.copyto(self._A, A)
+        np.copyto(self._B, B)
+        np.copyto(self._xp, x)
+        self._k0, self._j = k, 0
+
+    def follow(self, k: int, x: np.ndarray, r: np.ndarray, out: np.ndarray) -> None:
+        """The fallback command for deadline index ``k`` into ``out`` (m,), unsaturated. RT-safe."""
+        law = self.fallback
+        assert law is not None
+        j = k - self._k0
+        if self._j < 0 or not self._j <= j < self.N:
+            law(x, r, out)                                    # no plan left: the static law
+            return
+        m, U = self.m, self._U
+        while self._j < j:                                    # x̂_{i+1} = A x̂_i + B u_i
+            np.matmul(self._A, self._xp, out=self._t)
+            self._t += self._B @ U[self._j * m:(self._j + 1) * m]
+            self._xp[:] = self._t
+            self._j += 1
+        np.subtract(x, self._xp, out=self._t)
+        np.matmul(law.K_x, self._t, out=out)
+        out += U[j * m:(j + 1) * m]
+
 
 class MpcController(EstimatingController):
     """Conventional / tuned MPC (eqs. 23-29) or modified MPC with reference H_a control (31-41).
 
-    The unconstrained optimum comes from ``problem`` (QR or Cholesky), the first move is then
-    limited by ``limiter``; sqrt(J) of the applied plan is recorded. With a ``fallback`` law
-    the cycle applies it instead (``solver_status`` FALLBACK) when the solve would not finish
-    before :attr:`deadline` or fails (see :class:`AnytimeSolve`).
+    The unconstrained optimum comes from ``problem`` (QR or Cholesky), then ``limiter`` limits
+    the first move or the whole plan (``controller.limits``); sqrt(J) of the applied plan is
+    recorded. With a ``fallback`` law the cycle applies it instead (``solver_status`` FALLBACK)
+    when the solve would not finish before :attr:`deadline` or fails (see :class:`AnytimeSolve`).
     """
 
     def __init__(self, kind: str, robot: Any, reference: Any, Ts: float, estimator: Estimator,
@@ -166,10 +218,10 @@ class MpcController(EstimatingController):
         super().__init__(kind, robot, reference, Ts, estimator, u_max, window=problem.N + 1)
         self.problem = problem
         self.limiter = limiter
-        self.anytime = AnytimeSolve(fallback)
+        self.anytime = AnytimeSolve(fallback, estimator.n, problem.m, problem.N)
 
     def _reset_law(self) -> None:
-        self.anytime.budget.reset()
+        self.anytime.reset()
 
     def _law(self, x: np.ndarray, y: np.ndarray) -> None:
         if _solve_into(self, x, self.u, None):
@@ -179,10 +231,9 @@ class MpcController(EstimatingController):
         self.u_r[:] = self.u
 
     def fallback_law(self, x: np.ndarray, out: np.ndarray) -> None:
-        """The certified static law into ``out``, saturated; status FALLBACK. RT-safe."""
-        law = self.anytime.fallback
-        assert law is not None
-        law(x, self.R[0], out)
+        """The anytime fallback (:meth:`AnytimeSolve.follow`) into ``out``, saturated; status
+        FALLBACK. RT-safe."""
+        self.anytime.follow(self.k, x, self.R[0], out)
         saturate(out, self.u_max)
         self.status, self.sqrt_j = int(SolverStatus.FALLBACK), 0.0
 
@@ -205,7 +256,8 @@ def _solve_into(ctl: Any, x: np.ndarray, u: np.ndarray, offset: np.ndarray | Non
     if anytime.fallback is not None and not (np.isfinite(sj) and np.isfinite(U[:4]).all()):
         return False
     u[:] = U[:4]
-    ctl.status, ctl.sqrt_j = ctl.limiter.limit_first_move(pb, u, offset, sj)
+    ctl.status, ctl.sqrt_j = ctl.limiter.limit(pb, u, offset, sj)
+    anytime.remember(ctl.k, x, ctl.A, ctl.B, U)
     anytime.took(ctl.now() - t0)
     return True
 
@@ -225,7 +277,7 @@ class MpcAttenuationController(EstimatingController):
         super().__init__(kind, robot, reference, Ts, estimator, u_max, window=problem.N + 1)
         self.problem = problem
         self.limiter = limiter
-        self.anytime = AnytimeSolve(fallback)
+        self.anytime = AnytimeSolve(fallback, estimator.n, problem.m, problem.N)
         self.att = attenuation
         self._shared = estimator.form == "deviation"
         self.x_nom = estimator.x_nom if self._shared else np.zeros(estimator.n)
@@ -235,7 +287,7 @@ class MpcAttenuationController(EstimatingController):
         self._t = np.zeros(estimator.n)
 
     def _reset_law(self) -> None:
-        self.anytime.budget.reset()
+        self.anytime.reset()
         self.att.reset()
         if not self._shared:
             self.x_nom[:] = self._x0
@@ -243,10 +295,8 @@ class MpcAttenuationController(EstimatingController):
     def _law(self, x: np.ndarray, y: np.ndarray) -> None:
         np.subtract(y, self.x_nom[:2], out=self._dy)          # δy = y − C x*
         self.att.output(self._dy, self.u_a)
-        if not _solve_into(self, x, self.u_r, self.u_a):   # the certified static law for u_r
-            law = self.anytime.fallback
-            assert law is not None
-            law(x, self.R[0], self.u_r)
+        if not _solve_into(self, x, self.u_r, self.u_a):   # the plan or the certified static law
+            self.anytime.follow(self.k, x, self.R[0], self.u_r)
             self.status, self.sqrt_j = int(SolverStatus.FALLBACK), 0.0
         np.add(self.u_r, self.u_a, out=self.u)
         saturate(self.u, self.u_max)                          # no-op unless u_a alone exceeds

@@ -64,6 +64,7 @@ class Estimator:
         self.x_nom = np.zeros(n)       # x*_k (deviation form)
         self.nu = np.zeros(p)          # innovation ν_k
         self._t = np.zeros(n)
+        self._w = np.zeros(n)
         self._du = None
 
     def reset(self, x0: np.ndarray) -> None:
@@ -91,10 +92,10 @@ class Estimator:
 
         ``u_r`` matters only in deviation form (x* is propagated under it; None = u). RT-safe.
         """
-        t = self._t
+        t, w = self._t, self._w
         if self.form == "absolute":
             np.matmul(A, self.x_pred, out=t)
-            t += B @ u
+            t += np.matmul(B, u, out=w)                        # preallocated: no temporaries per cycle
         else:
             ur = u if u_r is None else u_r
             dx = self.x_pred - self.x_nom                     # δx̂_{k|k-1}
@@ -103,5 +104,5 @@ class Estimator:
             t += B @ (u - ur)                                 # δx̂ driven by u_a = u − u_r
             t += nom
             self.x_nom[:] = nom
-        t += self.H @ self.nu
+        t += np.matmul(self.H, self.nu, out=w)
         self.x_pred[:] = t

@@ -164,14 +164,20 @@ def _reference_law(cc: ControllerConfig, gains: Gains, robot: Robot, reference: 
                                   ReferenceLaw(gains.K_x, gains.K_r))
 
 
+def _limiter(cc: ControllerConfig, u_max: float) -> TorqueLimiter:
+    return TorqueLimiter(u_max, cc.torque_limit, cc.box_max_iter, cc.limits, cc.horizon, 4)
+
+
 def _mpc(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
          Ts: float, u_max: float) -> Controller:
-    limiter = TorqueLimiter(u_max, cc.torque_limit, cc.box_max_iter)
+    limiter = _limiter(cc, u_max)
+    keep = cc.limits == "horizon"
     if cc.kind == "mpc_ha_reference":
-        pb = MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, cc.q_du, gains.K_x, gains.K_r, solver=cc.solver)
+        pb = MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, cc.q_du, gains.K_x, gains.K_r, solver=cc.solver,
+                        keep_hessian=keep)
     else:
         q_yr, q_u = (cc.tuned.q_yr, cc.tuned.q_u) if cc.kind == "mpc_tuned" else (cc.q_yr, cc.q_u)
-        pb = MpcProblem(C_POS, 4, cc.horizon, q_yr, q_u, solver=cc.solver)
+        pb = MpcProblem(C_POS, 4, cc.horizon, q_yr, q_u, solver=cc.solver, keep_hessian=keep)
     return MpcController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max, pb, limiter,
                          fallback=_fallback(cc, gains))
 
@@ -180,8 +186,8 @@ def _attenuation(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Re
                  Ts: float, u_max: float) -> Controller:
     if gains.attenuation is None:
         raise ControlError("mpc_ha_attenuation needs the output-feedback controller (A_c, B_c, C_c, D_c)")
-    limiter = TorqueLimiter(u_max, cc.torque_limit, cc.box_max_iter)
-    pb = MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, solver=cc.solver)
+    limiter = _limiter(cc, u_max)
+    pb = MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, solver=cc.solver, keep_hessian=cc.limits == "horizon")
     return MpcAttenuationController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max, pb, limiter,
                                     AttenuationController(*gains.attenuation), fallback=_fallback(cc, gains))
 

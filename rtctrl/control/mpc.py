@@ -28,13 +28,17 @@ is conventional MPC (eqs. 23, 28). J = ||𝒜 U − b||² with (eqs. 38-40)::
 
 Three exact solves of min J (``controller.solver``; the same U to ~1e-14, tests ask 1e-9):
 
-* ``qr`` (paper eq. 41): Householder QR of the augmented [𝒜 | b] (LAPACK dgeqrf) gives
-  [R_1 c_1; 0 c_z]: U = R_1⁻¹ c_1 and sqrt(J) = |c_z|, the loss of the paper's diagram.
-* ``cholesky`` (default): the structured normal equations 𝒜ᵀ𝒜 U = 𝒜ᵀb. The weighted
-  blocks are gathered straight into S = [Q_YR G; Q_ΔU (I − M)] (no 𝒜 assembly, the Q_U rows
-  only add Q_U² to the diagonal), one GEMM SᵀS, Cholesky (dpotrf/dpotrs); J = bᵀb − (𝒜ᵀb)ᵀU.
-  With N = 20 at 2 ms: build + solve ≈ 90 µs against ≈ 160 µs for the QR.
-* ``reduced`` (exact for mechanical models; as fast as cholesky at N = 20, ~5x at N = 40): the
+* ``qr`` (paper eq. 41, :class:`StackedLeastSquares`): Householder QR of the augmented
+  [𝒜 | b] (LAPACK dgeqrf) gives [R_1 c_1; 0 c_z]: U = R_1⁻¹ c_1 and sqrt(J) = |c_z|, the loss
+  of the paper's diagram. 𝒜 has 4N extra rows for the Q_ΔU term; kept as the paper's route
+  and the independent reference.
+* ``cholesky`` (default, :class:`~rtctrl.control.condensed.CondensedProblem`): the normal
+  equations 𝒜ᵀ𝒜 U = 𝒜ᵀb formed without 𝒜. G and M are block Toeplitz in the same impulse
+  response A^l B, so H = 𝒜ᵀ𝒜 is a prefix sum along the block diagonals of the Gram matrix of
+  one (ρ, Nm) matrix of per-step output blocks, ρ = p + m (+ m with Q_ΔU): the Q_ΔU term adds
+  m rows to that matrix, not 4N rows to 𝒜, and the modified problem runs the same kernels as
+  the conventional one. Cholesky (dpotrf/dpotrs); J = bᵀb − gᵀU.
+* ``reduced`` (exact for mechanical models; at N = 20 ~1.2x slower than cholesky): the
   over-actuated robot's B has rank 2, B = [B_p; B_v] = B̄ B_v with B̄ = [T; I], T = B_p B_v⁺ (checked every cycle; ZOH of
   [0; M⁻¹Gᵀ] has this form). Every prediction then depends on U only through the
   generalised forces f_j = B_v u_j (2 per step), and for fixed f_j the torques are
@@ -47,10 +51,12 @@ Three exact solves of min J (``controller.solver``; the same U to ~1e-14, tests 
   per step. Q_U = 0 is not allowed (config: q_u > 0). When the structure check fails, or the
   torque box needs the full Hessian, the cycle uses the Cholesky solve.
 
-Torque limits act on the first move u_k only (the later moves are re-planned each cycle):
-with W = (𝒜ᵀ𝒜)⁻¹ restricted to the first m×m block, eliminating the later moves gives
+Torque limits (``controller.limits``, :mod:`rtctrl.control.torque_limits`): ``first_move``
+(default) binds u_k only (the later moves are re-planned each cycle): with W = (𝒜ᵀ𝒜)⁻¹
+restricted to the first m×m block, eliminating the later moves gives
 J(u_k) = J* + (u_k − u_k*)ᵀ W⁻¹ (u_k − u_k*) exactly, a 4-variable box QP solved by a
-primal-dual active-set method (:func:`box_qp`); see :mod:`rtctrl.control.torque_limits`.
+primal-dual active-set method (:func:`box_qp`). ``horizon`` binds all N moves: the box QP in
+U with H, g of :meth:`MpcProblem.qp_data`, solved by DAQP.
 """
 from __future__ import annotations
 
@@ -58,8 +64,10 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import lapack
 
+from rtctrl.control.condensed import CondensedProblem
 from rtctrl.errors import ControlError
 
 SOLVERS = ("cholesky", "qr", "reduced")
@@ -147,8 +155,8 @@ class ForceSpaceSolver:
     RT-safe after construction.
     """
 
-    def __init__(self, C: np.ndarray, m: int, N: int, q_yr: Sequence[float], q_u: Sequence[float],
-                 q_du: Sequence[float] | None, K_x: np.ndarray | None) -> None:
+    def __init__(self, C: np.ndarray, m: int, N: int, q_yr: ArrayLike, q_u: ArrayLike,
+                 q_du: ArrayLike | None, K_x: np.ndarray | None) -> None:
         C = np.asarray(C, dtype=float)
         p, n = C.shape
         r = n - p
@@ -254,10 +262,10 @@ class ForceSpaceSolver:
         np.matmul(self._S.T, self._S, out=H)
         np.matmul(self._S.T, self._b, out=self._g)
         HF = H.T
-        _, info = lapack.dpotrf(HF, lower=0, clean=0, overwrite_a=1)
+        _, info = lapack.dpotrf(HF, lower=1, clean=0, overwrite_a=1)   # lower: faster in OpenBLAS
         if info != 0:
             raise ControlError(f"MPC force-space normal equations not positive definite (dpotrf info {info})")
-        Fv, _ = lapack.dpotrs(HF, self._g, lower=0)
+        Fv, _ = lapack.dpotrs(HF, self._g, lower=1)
         c = self._c
         if self.modified:
             np.matmul(self._Mbar, Fv, out=c.reshape(-1))
@@ -270,175 +278,208 @@ class ForceSpaceSolver:
         return self.sqrt_j
 
 
+def _residuals(pred: Prediction, K_r: np.ndarray | None, x: np.ndarray, R: np.ndarray,
+               e1: np.ndarray, e2: np.ndarray, tmp: np.ndarray) -> None:
+    """e_1 = R_{k+1} − F x̂ (Np,) and, with ``K_r``, e_2 = K_R R_k + L x̂ (Nm,) into the buffers
+    (``tmp`` (Nm,) scratch). RT-safe."""
+    N = pred.N
+    np.matmul(pred.F, x, out=e1)
+    np.subtract(R[1:N + 1].reshape(-1), e1, out=e1)
+    if K_r is not None:
+        np.matmul(R[:N], K_r.T, out=e2.reshape(N, -1))
+        np.matmul(pred.L, x, out=tmp)
+        e2 += tmp
+
+
+class StackedLeastSquares:
+    """The ``qr`` solve (paper eqs. 39-41): Householder QR of the stacked [𝒜 | b].
+
+    𝒜 is assembled from the Toeplitz matrices G, M of :class:`Prediction` (4N extra rows
+    for the Q_ΔU term); kept as the paper's route and the independent reference of the
+    structured solve. RT-safe after construction (LAPACK workspaces are the only temporaries).
+    """
+
+    def __init__(self, C: np.ndarray, m: int, N: int, q_yr: np.ndarray, q_u: np.ndarray,
+                 q_du: np.ndarray | None, K_x: np.ndarray | None, K_r: np.ndarray | None) -> None:
+        modified = q_du is not None
+        self.pred = Prediction(C, m, N, K_x if modified else None)
+        p = self.pred.p
+        nu = N * m
+        self.N, self.m, self.nu = N, m, nu
+        self.K_r = K_r if modified else None
+        self._qy = np.tile(q_yr, N)
+        self._qd = np.tile(q_du, N) if q_du is not None else np.zeros(0)
+        rows = N * p + (nu if modified else 0)
+        self._S = np.empty((rows, nu))                        # [Q_YR G; Q_ΔU (I − M)]
+        self._QG = self._S[:N * p]
+        self._wG = np.zeros((N + 1, p, m))
+        self._qy_blk = q_yr[:, None]
+        if q_du is not None:
+            self._D = self._S[N * p:]
+            self._wD = np.zeros((N + 1, m, m))               # −Q_ΔU K_x A^j B, 0 (N−1), Q_ΔU (N)
+            self._wD[N] = np.diag(q_du)
+            self._nqd_blk = -q_du[:, None]
+            self._d_idx = _toeplitz_index(N, m, m, 1, N - 1, diag=N)
+        self._Aug = np.zeros((rows + nu, nu + 1), order="F")  # factored in place
+        self._AugQ = np.zeros((nu, nu + 1), order="F")        # its Q_U rows: [Q_U 0]
+        self._AugQ[np.arange(nu), np.arange(nu)] = np.tile(q_u, N)
+        self._e1 = np.empty(N * p)
+        self._e2 = np.empty(nu)
+        self._tmp = np.empty(nu)
+        self.factor = np.empty((nu, nu), order="F")           # R_1 of the last solve (R_1ᵀR_1 = 𝒜ᵀ𝒜)
+        self.factor_lower = 0
+
+    def build(self, A: np.ndarray, B: np.ndarray) -> None:
+        """𝒜 for this cycle's (A, B). RT-safe."""
+        pr, N = self.pred, self.N
+        pr.update(A, B, gather=False)
+        np.multiply(pr.blocks_G, self._qy_blk, out=self._wG)
+        np.take(self._wG.reshape(-1), pr.g_index, out=self._QG.reshape(-1), mode="clip")
+        if self.K_r is not None:                              # Q_ΔU (I − M)
+            np.multiply(pr.blocks_M[:N - 1], self._nqd_blk, out=self._wD[:N - 1])
+            np.take(self._wD.reshape(-1), self._d_idx, out=self._D.reshape(-1), mode="clip")
+
+    def solve(self, x: np.ndarray, R: np.ndarray, U: np.ndarray) -> float:
+        """Optimal U (Nm,) into ``U``; returns sqrt(J*) = |c_z|. RT-safe."""
+        rows, nu = self._S.shape
+        N, p = self.N, self.pred.p
+        _residuals(self.pred, self.K_r, x, R, self._e1, self._e2, self._tmp)
+        Aug = self._Aug
+        Aug[:rows, :nu] = self._S
+        np.multiply(self._e1, self._qy, out=Aug[:N * p, nu])  # b = [Q_YR e_1; Q_ΔU e_2]
+        if self.K_r is not None:
+            np.multiply(self._e2, self._qd, out=Aug[N * p:rows, nu])
+        Aug[rows:] = self._AugQ                               # the last factorisation overwrote them
+        qr, _, _, info = lapack.dgeqrf(Aug, overwrite_a=1)    # qr is Aug (F-ordered): no copy
+        if info != 0:
+            raise ControlError(f"MPC QR failed (dgeqrf info {info})")
+        R1 = qr[:nu, :nu]
+        Ux, info = lapack.dtrtrs(R1, qr[:nu, nu], lower=0)
+        if info != 0:
+            raise ControlError(f"MPC triangular factor singular (dtrtrs info {info})")
+        U[:] = Ux
+        np.copyto(self.factor, R1)                            # row signs irrelevant for RᵀR
+        return abs(float(qr[nu, nu]))
+
+
 class MpcProblem:
     """The (modified) MPC problem of one cycle and its exact unconstrained solve.
 
     ``q_yr`` (p,), ``q_u`` (m,), ``q_du`` (m,) or None: diagonals of the square-root weights.
     ``K_x`` (m,n), ``K_r`` (m,p): the H_a reference law (required when ``q_du`` is given).
-    ``solver``: "cholesky", "qr" or "reduced". :meth:`build` then :meth:`solve` each cycle (RT-safe:
-    preallocated arrays; LAPACK workspaces are the only temporaries).
+    ``solver``: "cholesky" (:class:`~rtctrl.control.condensed.CondensedProblem`), "qr"
+    (:class:`StackedLeastSquares`) or "reduced" (:class:`ForceSpaceSolver`, falling back to
+    cholesky). ``keep_hessian``: :meth:`qp_data` is used (the horizon-wide torque box).
+    :meth:`build` then :meth:`solve` each cycle; both RT-safe (preallocated arrays; LAPACK
+    workspaces are the only temporaries), and so are :meth:`first_move_hessian` and
+    :meth:`qp_data` after them.
     """
 
     def __init__(self, C: np.ndarray, n_u: int, N: int, q_yr: Sequence[float], q_u: Sequence[float],
                  q_du: Sequence[float] | None = None,
                  K_x: np.ndarray | None = None, K_r: np.ndarray | None = None,
-                 solver: str = "cholesky") -> None:
+                 solver: str = "cholesky", keep_hessian: bool = False) -> None:
         if solver not in SOLVERS:
             raise ControlError(f"unknown MPC solver {solver!r} (known: {', '.join(SOLVERS)})")
         modified = q_du is not None
         if modified and (K_x is None or K_r is None):
             raise ControlError("modified MPC needs the reference law gains K_x and K_r")
-        self.pred = Prediction(C, n_u, N, K_x if modified else None)
-        n, m, p = self.pred.n, n_u, self.pred.p
-        self._red = (ForceSpaceSolver(C, n_u, N, q_yr, q_u, q_du, K_x) if solver == "reduced"
-                     else None)
-        self._red_ok = False
-        self._A = np.empty((n, n))
-        self.n, self.m, self.p, self.N = n, m, p, N
+        if N < 1:
+            raise ControlError(f"horizon N must be >= 1, got {N}")
+        self.C = np.array(C, dtype=float)
+        p, n = self.C.shape
+        m = n_u
+        self.n, self.m, self.p, self.N, self.nu = n, m, p, N, N * m
         self.solver = solver
         self.modified = modified
-        nu = N * m
-        self.nu = nu
-        self._qy = np.tile(np.asarray(q_yr, dtype=float), N)        # (Np,) diag of Q_YR
-        self._qu2 = np.tile(np.asarray(q_u, dtype=float) ** 2, N)   # (Nm,)
-        self._qd = np.tile(np.asarray(q_du, dtype=float), N) if modified else np.zeros(nu)   # (Nm,) diag of Q_ΔU
+        self.q_yr = np.array(q_yr, dtype=float)
+        self.q_u = np.array(q_u, dtype=float)
+        self.q_du = np.array(q_du, dtype=float) if modified else np.zeros(m)
+        self.K_x = None if K_x is None else np.array(K_x, dtype=float).reshape(m, n)
         self.K_r = None if K_r is None else np.array(K_r, dtype=float).reshape(m, p)
-        rows = N * p + (nu if modified else 0)
-        self._S = np.empty((rows, nu))                        # [Q_YR G; Q_ΔU (I − M)]
-        self._b = np.empty(rows)                              # [b_1; b_2]
-        self._QG = self._S[:N * p]                            # views
-        self._b1 = self._b[:N * p]
-        self._H = np.empty((nu, nu))
-        self._Hdiag = self._H.reshape(-1)[::nu + 1]
-        self._g = np.empty(nu)
-        self.U = np.zeros(nu)
-        self._diag = np.arange(nu)
-        # weighted blocks gathered straight into S: Q_YR·(C A^j B), and for Q_ΔU (I − M) the
-        # blocks −Q_ΔU·(K_x A^j B) below the diagonal, Q_ΔU on it (block N), zero above (N−1)
-        self._wG = np.zeros((N + 1, p, m))
-        self._qy_blk = np.asarray(q_yr, dtype=float)[:, None]
-        if modified:
-            self._D = self._S[N * p:]
-            self._b2 = self._b[N * p:]
-            self._tmp = np.empty(nu)
-            self._wD = np.zeros((N + 1, m, m))
-            self._wD[N] = np.diag(np.asarray(q_du, dtype=float))
-            self._nqd_blk = -np.asarray(q_du, dtype=float)[:, None]
-            self._d_idx = _toeplitz_index(N, m, m, 1, N - 1, diag=N)
-        if solver == "qr":
-            self._Aug = np.zeros((rows + nu, nu + 1), order="F")        # factored in place
-            self._AugQ = np.zeros((nu, nu + 1), order="F")               # its Q_U rows: [Q_U 0]
-            self._AugQ[self._diag, self._diag] = np.sqrt(self._qu2)
+        qd = self.q_du if modified else None
+        self._ne = CondensedProblem(self.C, m, N, self.q_yr, self.q_u, qd, self.K_x, self.K_r, keep_hessian)
+        self._qr = (StackedLeastSquares(self.C, m, N, self.q_yr, self.q_u, qd, self.K_x, self.K_r)
+                    if solver == "qr" else None)
+        self._red = (ForceSpaceSolver(self.C, m, N, self.q_yr, self.q_u, qd, self.K_x) if solver == "reduced"
+                     else None)
+        self._red_ok = False
+        self._ne_built = False                                # H of this cycle factored
+        self._ne_grad = False                                 # g of this cycle formed
+        self._A = np.empty((n, n))
         self._B = np.empty((n, m))
-        self._e1 = np.empty(N * p)                             # R_{k+1} − F x̂
-        self._e2 = np.empty(nu)                                # K_R R_k + L x̂ (modified problem only)
-        self._E = np.zeros((nu, m))
+        self._x = np.empty(n)
+        self._R = np.empty((N + 1, p))
+        self._e1 = np.empty(N * p)
+        self._e2 = np.empty(self.nu)
+        self.U = np.zeros(self.nu)
+        self._E = np.zeros((self.nu, m))
         self._E[np.arange(m), np.arange(m)] = 1.0
-        self._factored = False
-        self._full_built = False
         self.sqrt_j = 0.0
 
     def build(self, A: np.ndarray, B: np.ndarray) -> None:
-        """Prediction matrices for this cycle's (A_k, B_k). RT-safe."""
+        """Prediction matrices (and, for cholesky, the factored H) for this cycle's (A_k, B_k). RT-safe."""
         np.copyto(self._A, A)
         np.copyto(self._B, B)
-        self._factored = False
+        self._ne_built = self._ne_grad = False
+        if self._qr is not None:
+            self._qr.build(A, B)
+            return
         if self._red is not None:
             self._red_ok = self._red.build(A, B)
             if self._red_ok:
-                self._full_built = False
                 return
-        self._build_full()
-
-    def _build_full(self) -> None:
-        pr = self.pred
-        pr.update(self._A, self._B, gather=False)
-        np.multiply(pr.blocks_G, self._qy_blk, out=self._wG)
-        np.take(self._wG.reshape(-1), pr.g_index, out=self._QG.reshape(-1), mode="clip")
-        if self.modified:                                     # Q_ΔU (I − M)
-            np.multiply(pr.blocks_M[:self.N - 1], self._nqd_blk, out=self._wD[:self.N - 1])
-            np.take(self._wD.reshape(-1), self._d_idx, out=self._D.reshape(-1), mode="clip")
-        self._full_built = True
+        self._ne.build(A, B)
+        self._ne_built = True
 
     def solve(self, x: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, float]:
         """Minimise J for state x̂_k (n,) and reference window R (N+1, p) = r_k..r_{k+N}.
 
         Returns (U (Nm,) — a view reused next call, sqrt(J*)). RT-safe.
         """
-        N = self.N
-        red = self._red if self._red_ok else None
-        pf = red.pred if red is not None else self.pred       # F, L do not depend on B
-        np.matmul(pf.F, x, out=self._e1)
-        np.subtract(R[1:N + 1].reshape(-1), self._e1, out=self._e1)
-        if self.modified:
-            e2, K_r = self._e2, self.K_r
-            if K_r is None:  # cannot happen: __init__ refuses a modified problem without K_r
-                raise ControlError("modified MPC needs the reference law gain K_r")
-            np.matmul(R[:N], K_r.T, out=e2.reshape(N, self.m))
-            np.matmul(pf.L, x, out=self._tmp)
-            e2 += self._tmp
-        if red is not None:
-            self.sqrt_j = red.solve(self._e1, self._e2, self.U)
+        if self._ne_built:
+            self.sqrt_j = self._ne.solve(x, R, self.U)
+            self._ne_grad = True
             return self.U, self.sqrt_j
-        self._full_rhs()
-        if self.solver == "qr":
-            self._solve_qr()
-        else:
-            self._solve_cholesky()
+        np.copyto(self._x, x)                                 # for qp_data()
+        np.copyto(self._R, R)
+        if self._qr is not None:
+            self.sqrt_j = self._qr.solve(x, R, self.U)
+            return self.U, self.sqrt_j
+        red = self._red
+        assert red is not None and self._red_ok
+        _residuals(red.pred, self.K_r if self.modified else None, x, R, self._e1, self._e2,
+                   self.U)                                    # U as scratch: the solve overwrites it
+        self.sqrt_j = red.solve(self._e1, self._e2, self.U)
         return self.U, self.sqrt_j
 
-    def _full_rhs(self) -> None:
-        np.multiply(self._e1, self._qy, out=self._b1)         # Q_YR (R_{k+1} − F x̂)
-        if self.modified:
-            np.multiply(self._e2, self._qd, out=self._b2)     # Q_ΔU (K_R R_k + L x̂)
+    def _condensed(self) -> CondensedProblem:
+        """The structured problem of this cycle, built and its gradient formed (after a :meth:`solve`)."""
+        if not self._ne_built:
+            self._ne.build(self._A, self._B)
+            self._ne_built = True
+        if not self._ne_grad:
+            self._ne.gradient(self._x, self._R)
+            self._ne_grad = True
+        return self._ne
 
-    def _solve_cholesky(self) -> None:
-        H = self._H
-        np.matmul(self._S.T, self._S, out=H)                  # 𝒜ᵀ𝒜 without the Q_U rows
-        np.matmul(self._S.T, self._b, out=self._g)
-        self._Hdiag += self._qu2                              # strided view of diag(H)
-        HF = H.T                                              # symmetric: F-ordered view, in place
-        _, info = lapack.dpotrf(HF, lower=0, clean=0, overwrite_a=1)
-        if info != 0:
-            raise ControlError(f"MPC normal equations not positive definite (dpotrf info {info})")
-        U, info = lapack.dpotrs(HF, self._g, lower=0)
-        self.U[:] = U
-        self._factor = HF
-        self._factored = True
-        bb = float(self._b @ self._b)
-        self.sqrt_j = float(np.sqrt(max(bb - float(self._g @ self.U), 0.0)))
+    def qp_data(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(H (Nm,Nm), g (Nm,), bᵀb) of the last :meth:`solve`: J(U) = UᵀHU − 2gᵀU + bᵀb.
 
-    def _solve_qr(self) -> None:
-        rows, nu = self._S.shape
-        Aug = self._Aug
-        Aug[:rows, :nu] = self._S
-        Aug[:rows, nu] = self._b
-        Aug[rows:] = self._AugQ                               # the last factorisation overwrote them
-        qr, _, _, info = lapack.dgeqrf(Aug, overwrite_a=1)    # qr is Aug (F-ordered): no copy
-        if info != 0:
-            raise ControlError(f"MPC QR failed (dgeqrf info {info})")
-        R1 = qr[:nu, :nu]
-        U, info = lapack.dtrtrs(R1, qr[:nu, nu], lower=0)
-        if info != 0:
-            raise ControlError(f"MPC triangular factor singular (dtrtrs info {info})")
-        self.U[:] = U
-        self._factor = R1                                     # R1ᵀR1 = 𝒜ᵀ𝒜 (row signs irrelevant)
-        self._factored = True
-        self.sqrt_j = abs(float(qr[nu, nu]))
+        Needs ``keep_hessian``. Views reused next cycle. RT-safe.
+        """
+        if not self._ne.keep_hessian:
+            raise ControlError("qp_data() needs MpcProblem(keep_hessian=True)")
+        ne = self._condensed()
+        return ne.H, ne.g, ne.bb
 
     def first_move_hessian(self) -> np.ndarray:
         """W⁻¹ (m, m): Hessian of J in the first move after eliminating the others. RT-safe.
 
         Uses the factor of the last :meth:`solve` (Cholesky or QR R_1, both R with RᵀR = 𝒜ᵀ𝒜).
         """
-        if not self._factored:
-            if not self._red_ok:
-                raise ControlError("first_move_hessian() needs a solve() first")
-            if not self._full_built:                          # reduced solve: factor the full problem
-                self._build_full()
-            self._full_rhs()
-            self._solve_cholesky()
-        Z, _ = lapack.dpotrs(self._factor, self._E, lower=0)
+        src: StackedLeastSquares | CondensedProblem = self._qr if self._qr is not None else self._condensed()
+        Z, _ = lapack.dpotrs(src.factor, self._E, lower=src.factor_lower)
         return np.linalg.inv(Z[:self.m])
 
     def cost(self, x: np.ndarray, R: np.ndarray, U: np.ndarray) -> float:
@@ -447,19 +488,19 @@ class MpcProblem:
         Independent of the stacked matrices (a check; not RT-safe). Needs the (A, B) of the
         last :meth:`build` and, for the modified problem, K_x and K_r.
         """
-        A, B = self._A, self._B
+        A, B, C = self._A, self._B, self.C
         m, N = self.m, self.N
-        qy, qu = self._qy[:self.p], np.sqrt(self._qu2[:m])
         xj = np.array(x, dtype=float)
         J = 0.0
         for j in range(N):
             u = U[j * m:(j + 1) * m]
             if self.modified:
-                u_ha = self.pred.K_x @ xj + self.K_r @ R[j]
-                J += float(np.sum((self._qd[:m] * (u - u_ha)) ** 2))
-            J += float(np.sum((qu * u) ** 2))
+                assert self.K_x is not None and self.K_r is not None
+                u_ha = self.K_x @ xj + self.K_r @ R[j]
+                J += float(np.sum((self.q_du * (u - u_ha)) ** 2))
+            J += float(np.sum((self.q_u * u) ** 2))
             xj = A @ xj + B @ u
-            J += float(np.sum((qy * (self.pred.C @ xj - R[j + 1])) ** 2))
+            J += float(np.sum((self.q_yr * (C @ xj - R[j + 1])) ** 2))
         return J
 
 

@@ -90,28 +90,38 @@ class ControllerConfig:
         "cholesky", choices=("cholesky", "qr", "reduced"),
         doc="MPC least-squares solve, all with the same optimum: qr = orthogonal-triangular "
             "decomposition of the stacked square-root system (paper eqs. 39-41); cholesky = its "
-            "normal equations; reduced = the exact reduction to the 2 generalised forces per step "
-            "of the over-actuated robot (N*2 instead of N*4 unknowns: as fast as cholesky at N = 20, "
-            "5x faster at N = 40; falls back to cholesky when B lacks that structure or the torque "
-            "box needs the full problem)")
+            "normal equations, formed from the block-Toeplitz structure without the stacked matrix; "
+            "reduced = the exact reduction to the 2 generalised forces per step of the over-actuated "
+            "robot (N*2 instead of N*4 unknowns; at N = 20 about 1.2x slower than cholesky; falls back "
+            "to cholesky when B lacks that structure or the torque box needs the full problem)")
     torque_limit: str = setting(
         "box", choices=("box", "saturate"),
         doc="when the unconstrained first move exceeds robot.u_max: box = box-constrained solve "
             "of the MPC problem (primal-dual active set, falling back to saturation), saturate = scale "
             "the command down uniformly (keeps its direction)")
+    limits: str = setting(
+        "first_move", choices=("first_move", "horizon"),
+        doc="moves of the MPC plan the torque box binds (torque_limit = box): first_move = the applied "
+            "move only (4-variable QP; later moves re-planned each cycle); horizon = all N moves, the "
+            "box-constrained QP solved exactly by DAQP when the unconstrained plan leaves the box "
+            "(falls back to first_move on a failure or budget overrun)")
     anytime: bool = setting(
         True, doc="MPC kinds: when the solve would not finish before the write deadline (its time measured "
-                  "online) or fails, apply the design's certified static law u = K_x x + K_r r instead "
+                  "online) or fails, follow the last plan with the design's state feedback, "
+                  "u = U_j + K_x (x - x_plan,j), or past its horizon the certified static law u = K_x x + K_r r "
                   "(solver_status fallback); false = always solve, a late cycle then misses its deadline")
     box_max_iter: int = setting(
         8, unit="iterations", ge=1, le=100,
-        doc="iteration budget of the box-constrained solve per cycle")
+        doc="iteration budget of the box-constrained solve per cycle (limits = horizon: per move of "
+            "the plan, N times this in all)")
     tuned: TunedMpcConfig = setting(TunedMpcConfig(), doc="weights of the tuned MPC")
 
     def validate(self) -> None:
         _check_len("q_yr", self.q_yr, 2)
         _check_len("q_u", self.q_u, 4)
         _check_len("q_du", self.q_du, 4)
+        if self.limits == "horizon" and self.torque_limit != "box":
+            raise ConfigError("limits", f"horizon needs torque_limit = box, got {self.torque_limit!r}")
 
 
 def _check_len(key: str, value: tuple[float, ...], n: int) -> None:

@@ -371,7 +371,7 @@ class CycleLoop:
         sq_sum = 0.0
         err_max = 0.0
         reason = "completed"
-        skipped = 0
+        skipped = pending = 0
         executed = 0
         tracked = 0
         warned = False
@@ -408,6 +408,10 @@ class CycleLoop:
                 wrote = False
                 try:
                     commanding = drives.state == ACTIVE and not sup.tripped
+                    if pending:                        # the skipped periods passed for the plant and
+                        drives.elapse(pending)         # the estimate too (inside the try: a plant that
+                        controller.elapse(pending)     # fails in them is a safety stop like any other)
+                        pending = 0
                     fb = drives.read()
                     t_upd = now()
                     if commanding:                     # a stall first: the drives' own reaction to it
@@ -496,9 +500,7 @@ class CycleLoop:
                         break
                     running = False                # the command plane waits for fault_reset
                 skipped = dl.advance(t_done)
-                if skipped and wrote:
-                    drives.elapse(skipped)             # time passed for the plant and the estimate too
-                    controller.elapse(skipped)
+                pending = skipped if wrote else 0      # carried through at the next cycle's start
                 if running and wrote:
                     k_traj += dl.k - k
                 if progress is not None and executed % progress_every == 0:

@@ -18,7 +18,10 @@ Two implementations:
   project VM: ~9 us against ~86 us for the same formulas vectorised in numpy
   over the 4 legs (each numpy call on a length-4 array costs ~0.5 us, a scalar
   float operation ~15 ns). Tests check it against the reference path and the
-  independent multiplier model (:mod:`rtctrl.model.dae`).
+  independent multiplier model (:mod:`rtctrl.model.dae`);
+* the plant's path :meth:`Dynamics.stage`: :meth:`terms` and :meth:`Dynamics.acceleration`
+  fused into one pass over the legs with the IK inlined (no tuples, lists or calls per leg),
+  the same operations in the same order, so bitwise the same result (tested).
 """
 from __future__ import annotations
 
@@ -139,6 +142,70 @@ class Dynamics(Kinematics):
             g.append(gx)
             g.append(gy)
         return mxx, mxy, myy, dxx, dxy, dyx, dyy, tuple(g)
+
+    def stage(self, px: float, py: float, vx: float, vy: float, u0: float, u1: float, u2: float, u3: float,
+              fx: float, fy: float, sx: float = 0.0, sy: float = 0.0) -> tuple[float, float, float, float]:
+        """One fused model evaluation of the plant's integrator: (ax, ay, fx', fy'). RT-safe.
+
+        The tool acceleration M^{-1} (G^T u - D v + f') with f' = (fx, fy) + M (sx, sy): a
+        force given directly and/or as an acceleration (sx, sy) scaled by this state's M
+        (the plant's f_ext = M sigma_a w_a). Floats in, floats out (no ``float()`` casts:
+        the caller passes Python floats). The same arithmetic, operation for operation and in
+        the same order, as :meth:`terms` followed by :meth:`acceleration` (bitwise equal
+        results, tested), without the per-leg tuples, the list of G rows and the calls: about
+        twice as fast, and the RK4 plant makes four of these per period.
+        """
+        l1, l2, ia, ib, h, b = self.l1, self.l2, self.i_a, self.i_b, self.h, self.b
+        fcoul, eps = self.f_c / self.eps_c, self.eps_c
+        coulomb = self.f_c > 0.0
+        c0, c1, sb_min = self._ik_c0, self._ik_c1, self.params.sin_beta_min
+        mxx = myy = self.m_p
+        mxy = dxx = dxy = dyx = dyy = rx = ry = 0.0
+        for (ax, ay, sg, _), ui in zip(self._legs, (u0, u1, u2, u3)):
+            # legs_scalar(), inlined
+            dx, dy = px - ax, py - ay
+            r2 = dx * dx + dy * dy
+            ca = (c0 + r2) / (c1 * r2)
+            s2 = 1.0 / r2 - ca * ca
+            if not s2 > 0.0:
+                self.legs_scalar(px, py)                 # raises the detailed error
+            sa = sg * math.sqrt(s2)
+            ct, st = ca * dx - sa * dy, ca * dy + sa * dx
+            cp, sp = (dx - l1 * ct) / l2, (dy - l1 * st) / l2
+            sb, cb = ct * sp - st * cp, ct * cp + st * sp
+            if abs(sb) < sb_min:
+                self.legs_scalar(px, py)
+            # terms(), per leg
+            q1, q2 = 1.0 / (l1 * sb), -1.0 / (l2 * sb)
+            gx, gy, kx, ky = cp * q1, sp * q1, ct * q2, st * q2
+            td, pd = gx * vx + gy * vy, kx * vx + ky * vy
+            hc, hs, cot = h * cb, h * sb, cb / sb
+            p11 = (ia * cot - hc * l1 / (l2 * sb)) * td + b
+            if coulomb:
+                z = td / eps
+                p11 += fcoul * (1.0 - z * z / 3.0 if abs(z) < 1e-4 else math.tanh(z) / z)
+            p12 = (ia * l2 / (l1 * sb) - hc * cot - hs) * pd
+            p21 = (hc * cot - ib * l1 / (l2 * sb) + hs) * td
+            p22 = (hc * l2 / (l1 * sb) - ib * cot) * pd
+            mxx += (ia * gx + 2.0 * hc * kx) * gx + ib * kx * kx
+            mxy += (ia * gx + hc * kx) * gy + (hc * gx + ib * kx) * ky
+            myy += (ia * gy + 2.0 * hc * ky) * gy + ib * ky * ky
+            ux, uy = p11 * gx + p21 * kx, p11 * gy + p21 * ky
+            wx, wy = p12 * gx + p22 * kx, p12 * gy + p22 * ky
+            dxx += ux * gx + wx * kx
+            dxy += ux * gy + wx * ky
+            dyx += uy * gx + wy * kx
+            dyy += uy * gy + wy * ky
+            # acceleration(): G^T u, in its order
+            rx += gx * ui
+            ry += gy * ui
+        if sx != 0.0 or sy != 0.0:
+            fx += mxx * sx + mxy * sy
+            fy += mxy * sx + myy * sy
+        rx = rx - dxx * vx - dxy * vy + fx
+        ry = ry - dyx * vx - dyy * vy + fy
+        det = mxx * myy - mxy * mxy
+        return (myy * rx - mxy * ry) / det, (mxx * ry - mxy * rx) / det, fx, fy
 
     def acceleration(self, px: float, py: float, vx: float, vy: float, u: tuple | list | np.ndarray,
                      fx: float = 0.0, fy: float = 0.0, terms: tuple | None = None) -> tuple[float, float]:

@@ -55,25 +55,6 @@ def solve_sym2(a00: float, a01: float, a11: float, b0: float, b1: float) -> tupl
     return (a11 * b0 - a01 * b1) / det, (a00 * b1 - a01 * b0) / det
 
 
-def leg_scalar(l1: float, l2: float, ax: float, ay: float, sg: float, px: float, py: float) -> tuple | None:
-    """Scalar IK of one leg: (cos theta, sin theta, cos psi, sin psi, sin beta, cos beta), None if unreachable.
-
-    The single-pose fast path (plain float arithmetic, ~15 ns per operation
-    against ~0.5 us per numpy call on a length-4 array); same formulas as
-    :meth:`Kinematics.legs`.
-    """
-    dx, dy = px - ax, py - ay
-    r2 = dx * dx + dy * dy
-    ca = (l1 * l1 - l2 * l2 + r2) / (2.0 * l1 * r2)
-    s2 = 1.0 / r2 - ca * ca
-    if not s2 > 0.0:
-        return None
-    sa = sg * math.sqrt(s2)
-    ct, st = ca * dx - sa * dy, ca * dy + sa * dx
-    cp, sp = (dx - l1 * ct) / l2, (dy - l1 * st) / l2
-    return ct, st, cp, sp, ct * sp - st * cp, ct * cp + st * sp
-
-
 class Kinematics:
     """Geometry of the robot: IK, FK, drive and leg Jacobians, workspace checks.
 
@@ -96,21 +77,39 @@ class Kinematics:
         phi = np.arctan2(-self.anchors[:, 1], -self.anchors[:, 0])
         self._theta_home = phi + _wrap(np.arctan2(home.sin_theta, home.cos_theta) - phi)
         self._psi_home = np.arctan2(home.sin_psi, home.cos_psi)
+        #: constants of the scalar IK: l1^2 - l2^2 and 2 l1 (computed once, rounded as inline)
+        self._ik_c0, self._ik_c1 = self.l1 * self.l1 - self.l2 * self.l2, 2.0 * self.l1
         #: per-leg constants of the scalar path: (A_x, A_y, sigma, theta_home)
         self._legs = tuple((float(self.anchors[i, 0]), float(self.anchors[i, 1]), float(self.sigma[i]),
                             float(self._theta_home[i])) for i in range(4))
 
     def legs_scalar(self, px: float, py: float) -> list[tuple]:
-        """:func:`leg_scalar` of the four legs at one pose; raises like :meth:`legs`. RT-safe."""
+        """Scalar IK of the four legs at one pose: per leg (cos theta, sin theta, cos psi, sin psi,
+        sin beta, cos beta); raises like :meth:`legs`. RT-safe.
+
+        The single-pose fast path (plain float arithmetic, ~15 ns per operation against
+        ~0.5 us per numpy call on a length-4 array); the formulas of :meth:`legs`.
+        :meth:`~rtctrl.model.dynamics.Dynamics.stage` repeats them inline, operation for operation.
+        """
+        l1, l2, c0, c1, sb_min = self.l1, self.l2, self._ik_c0, self._ik_c1, self.params.sin_beta_min
         out = []
         for ax, ay, sg, _ in self._legs:
-            g = leg_scalar(self.l1, self.l2, ax, ay, sg, px, py)
-            if g is None or abs(g[4]) < self.params.sin_beta_min:
+            dx, dy = px - ax, py - ay
+            r2 = dx * dx + dy * dy
+            ca = (c0 + r2) / (c1 * r2)
+            s2 = 1.0 / r2 - ca * ca
+            sb = 0.0
+            if s2 > 0.0:
+                sa = sg * math.sqrt(s2)
+                ct, st = ca * dx - sa * dy, ca * dy + sa * dx
+                cp, sp = (dx - l1 * ct) / l2, (dy - l1 * st) / l2
+                sb = ct * sp - st * cp
+            if not s2 > 0.0 or abs(sb) < sb_min:
                 self.legs(np.array([px, py]))          # raises the detailed error
                 # only reached if rounding differs between the two paths at the threshold
-                cls = UnreachablePoseError if g is None else SingularPoseError
+                cls = UnreachablePoseError if not s2 > 0.0 else SingularPoseError
                 raise cls(f"pose p = ({px:.6g}, {py:.6g}) m: a leg is out of reach or singular")
-            out.append(g)
+            out.append((ct, st, cp, sp, sb, ct * cp + st * sp))
         return out
 
     # ------------------------------------------------------------------ legs
@@ -246,6 +245,15 @@ class Kinematics:
             q = 1.0 / (self.l1 * g[4])
             rows.append((g[2] * q, g[3] * q))
         return rows
+
+    def sensors_into(self, px: float, py: float, theta: np.ndarray, G: np.ndarray) -> None:
+        """Drive angles (:meth:`ik`) into theta (4,) and drive Jacobian (:meth:`drive_jacobian`) into
+        G (4, 2) at one pose from one :meth:`legs_scalar`, the same values as the two calls. RT-safe."""
+        l1 = self.l1
+        for i, (g, leg) in enumerate(zip(self.legs_scalar(px, py), self._legs)):
+            theta[i] = leg[3] + _wrap(math.atan2(g[1], g[0]) - leg[3])
+            q = 1.0 / (l1 * g[4])
+            G[i, 0], G[i, 1] = g[2] * q, g[3] * q
 
     def tool_velocity(self, p: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
         """Least-squares tool velocity v (2,) m/s = (G^T G)^{-1} G^T theta_dot from the 4 drive rates. RT-safe."""

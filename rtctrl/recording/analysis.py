@@ -82,7 +82,9 @@ def recording_stats(rec: Recording, defaults_doc: dict[str, Any]) -> dict[str, A
 
     ``tracking`` is :func:`recording_tracking` (``defaults_doc``: see :func:`tracking_params`);
     ``stored`` the close-time ``rtctrl.deadline_stats`` metadata (None when absent) for
-    comparison. JSON-ready.
+    comparison; ``certificate`` the run's timing certificate (``rtctrl.certificate`` metadata:
+    ``t``, ``verdict``, ``data``; None in files written before it or without a start-up gate);
+    ``segment`` the file's place in a rotated run (0 = first; None in older files). JSON-ready.
     """
     try:
         bin_width, hist_max = histogram_params(rec.metadata)
@@ -99,6 +101,8 @@ def recording_stats(rec: Recording, defaults_doc: dict[str, Any]) -> dict[str, A
         "deadline": deadline_stats(cycles, bin_width=bin_width, hist_max=hist_max),
         "tracking": tracking,
         "stored": rec.metadata.get("rtctrl.deadline_stats"),
+        "certificate": rec.metadata.get("rtctrl.certificate"),
+        "segment": _section(rec.metadata.get("rtctrl.recording"), "rtctrl.recording metadata").get("segment"),
     }
 
 

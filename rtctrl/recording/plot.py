@@ -9,6 +9,15 @@ from rtctrl.errors import RecordingError
 from rtctrl.recording.reader import Recording
 
 
+def _period(rec: Recording) -> float:
+    """The loop period (s) of the recording: its ``rtctrl.config``, else the median deadline step."""
+    loop = rec.metadata.get("rtctrl.config", {}).get("loop", {})
+    if isinstance(loop, dict) and isinstance(loop.get("period"), (int, float)):
+        return float(loop["period"])
+    steps = np.diff(rec.cycles["t_deadline"]) / np.maximum(np.diff(rec.cycles["cycle"]), 1)
+    return float(np.median(steps)) if steps.size else 0.0
+
+
 def plot_recording(rec: Recording, out: str | Path, *, dpi: int = 110) -> Path:
     """Draw position vs reference, tracking error, torques and loop timing over time; save as PNG.
 
@@ -44,16 +53,22 @@ def plot_recording(rec: Recording, out: str | Path, *, dpi: int = 110) -> Path:
     ax.set_ylabel("torque command [N m]")
     ax.legend(loc="upper right", fontsize=8, ncol=4)
     ax = axes[3]
+    # a cycle misses when its write ends more than one period after its deadline
+    done = (c["lateness"] + c["d_total"]) * 1e6
     ax.plot(t, c["lateness"] * 1e6, lw=0.6, label="wake-up lateness")
-    ax.plot(t, c["d_total"] * 1e6, lw=0.6, label="read..write duration")
+    ax.plot(t, done, lw=0.6, label="write done (lateness + read..write)")
+    period = _period(rec)
+    ax.axhline(period * 1e6, color="r", lw=1.0, ls="--", label=f"deadline: 1 period = {period * 1e6:.0f} µs")
     missed = np.flatnonzero(c["missed"])
     if missed.size:
-        ax.plot(t[missed], c["lateness"][missed] * 1e6, "rx", ms=4, label=f"missed ({missed.size})")
-    ax.set_ylabel("timing [us]")
+        ax.plot(t[missed], done[missed], "rx", ms=4, label=f"missed ({missed.size})")
+    ax.set_ylim(bottom=0.0)
+    ax.set_ylabel("time after the deadline [µs]")
     ax.set_xlabel("time since first cycle [s]")
     ax.legend(loc="upper right", fontsize=8)
     for ax in axes:
         ax.grid(True, lw=0.3)
+        ax.ticklabel_format(axis="y", style="plain", useOffset=False)   # values as they are: no 1e7 offset
     fig.suptitle(f"{Path(rec.path).name}: {len(c)} cycles", fontsize=10)
     fig.tight_layout()
     path = Path(out)

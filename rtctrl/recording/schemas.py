@@ -10,6 +10,9 @@ Foxglove and the ``mcap`` tools read a JSON channel through its schema
 * ``/rtctrl/events`` faults, state changes, warnings: ``{t, kind, text, data}``.
 * ``/rtctrl/status`` the ~1 Hz status the telemetry publishes: an object with
   at least ``t``; its other keys are the publisher's.
+
+Beside them the Foxglove-native protobuf channels ``/rtctrl/scene``, ``/rtctrl/tf``
+and ``/rtctrl/log`` (:mod:`rtctrl.recording.foxglove_channels`).
 """
 from __future__ import annotations
 
@@ -22,6 +25,10 @@ from rtctrl.record import CYCLE_DTYPE, SAFETY, SOLVER_STATUS
 CYCLE_TOPIC = "/rtctrl/cycle"
 EVENTS_TOPIC = "/rtctrl/events"
 STATUS_TOPIC = "/rtctrl/status"
+#: Foxglove-native (protobuf) channels, see :mod:`rtctrl.recording.foxglove_channels`
+SCENE_TOPIC = "/rtctrl/scene"
+TF_TOPIC = "/rtctrl/tf"
+LOG_TOPIC = "/rtctrl/log"
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"

@@ -53,12 +53,22 @@ def _base(mode: str, listen: Sequence[str], connect: Sequence[str], multicast: b
     return zc
 
 
+#: paths inside a zenoh config file that we resolve against the file's folder (zenoh itself
+#: takes them relative to the working directory, which a daemon started by systemd does not choose)
+_ZENOH_FILE_PATHS = ("transport/auth/usrpwd/dictionary_file",)
+
+
 def _from_file(path: str | Path, key: str) -> zenoh.Config:
     p = Path(path)
     if not p.is_file():
         raise TelemetryError(f"{key}: zenoh config file not found: {p}")
     try:
-        return zenoh.Config.from_file(str(p))
+        conf = zenoh.Config.from_file(str(p))
+        for inner in _ZENOH_FILE_PATHS:
+            value = json.loads(conf.get_json(inner))
+            if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
+                conf.insert_json5(inner, json.dumps(str(p.parent / value)))
+        return conf
     except Exception as exc:  # zenoh raises its own ZError with the parser's message
         raise TelemetryError(f"{key}: invalid zenoh config {p}: {exc}") from None
 

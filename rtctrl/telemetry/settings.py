@@ -1,6 +1,7 @@
-"""The ``telemetry`` configuration section (light module: no zenoh import)."""
+"""The ``telemetry`` and ``foxglove`` configuration sections (light module: no zenoh or foxglove import)."""
 from __future__ import annotations
 
+import ipaddress
 import re
 from dataclasses import dataclass
 
@@ -71,3 +72,31 @@ class TelemetryConfig:
             raise ConfigError("zenoh_config", "must be a file path or null")
         if len(set(self.command_verbs)) != len(self.command_verbs):
             raise ConfigError("command_verbs", f"lists a verb twice: {list(self.command_verbs)}")
+
+
+@dataclass(frozen=True)
+class FoxgloveConfig:
+    """The live Foxglove WebSocket server of the sidecar: the Foxglove app connects to ws://host:port.
+
+    Off by default. It binds loopback unless ``host`` names another address: the
+    Foxglove protocol has no authentication, so whoever reaches the port sees the
+    telemetry (read only: the server offers no client publishing, services or parameters).
+    """
+
+    enabled: bool = setting(False, doc="serve the live Foxglove WebSocket (ws://<host>:<port>) from the sidecar: "
+                            "robot scene, cycle records, status and events, the MCAP's topics")
+    host: str = setting("127.0.0.1", doc="IP address the Foxglove server binds: 127.0.0.1 or ::1 (this machine "
+                        "only); another address, e.g. 0.0.0.0, serves the network (no authentication)")
+    port: int = setting(8765, doc="TCP port of the Foxglove server (Foxglove's default 8765)", ge=1, le=65535)
+    scene_rate: float = setting(25.0, unit="Hz", doc="rate of the robot scene /rtctrl/scene (foxglove.SceneUpdate) "
+                                "and tool frame /rtctrl/tf sent live", gt=0.0, le=200.0)
+    cycle_rate: float = setting(50.0, unit="Hz", doc="rate of the cycle records (/rtctrl/cycle: torques, timing, "
+                                "y and r) sent live; the recording keeps every cycle", gt=0.0, le=1000.0)
+
+    def validate(self) -> None:
+        try:
+            ipaddress.ip_address(self.host)
+        except ValueError:
+            # a name could resolve to a non-loopback address: a bind beyond this machine must be written out
+            raise ConfigError("host", f"must be an IP address (127.0.0.1 or ::1 = this machine only, "
+                              f"0.0.0.0 = every interface), got {self.host!r}") from None

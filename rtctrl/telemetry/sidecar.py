@@ -10,7 +10,9 @@ the consumer process, which attaches to the shared-memory
 * publishes every ``telemetry.decimation``-th record, the status every
   ``telemetry.status_period``, the events, the liveliness token and the
   stats / config queryables (when ``telemetry.enabled``),
-* runs the command plane (when ``telemetry.commands``).
+* runs the command plane (when ``telemetry.commands``),
+* serves the live Foxglove WebSocket (when ``foxglove.enabled``,
+  :mod:`rtctrl.telemetry.foxglove_live`).
 
 The loop side only copies into shared memory: :attr:`Sidecar.sink` (a
 :class:`~rtctrl.loop.sinks.RecordSink`), :meth:`Sidecar.poll_command`,
@@ -22,7 +24,7 @@ records and counts them.
 the network it joins) before the recording file is created; a start that
 fails leaves no file behind and raises :class:`TelemetryError` with one
 line naming the key at fault (``telemetry.listen``, ``telemetry.zenoh_config``,
-``telemetry.name``, ``recording.folder`` ...).
+``telemetry.name``, ``foxglove.port``, ``recording.folder`` ...).
 
 **Supervision.** A watcher thread of the loop's process (blocked on the
 child's process sentinel and its pipe; never on the loop's path) notices the
@@ -36,7 +38,7 @@ in the ring (``telemetry.ring_capacity``); the ones the dead child had taken
 but not yet written to a closed chunk are lost and counted.
 
 **Parts fail independently.** Inside a child the recorder, the zenoh
-session and the command plane are three parts: an error of one (a full
+session, the command plane and the Foxglove server are four parts: an error of one (a full
 disk: ``No space left on device``) ends that part only, with a loud event on
 every channel still alive (zenoh ``rtctrl/<name>/events``, the recording, a
 line on stderr), and shows in :meth:`Sidecar.failures` and the summary of
@@ -73,7 +75,7 @@ from rtctrl.record import CYCLE_DTYPE, SAFETY
 from rtctrl.recording.settings import RecordingConfig
 from rtctrl.telemetry.commands import MAILBOX, REPLY_MARGIN, STOP_SLOTS, Command, ReplayEntry, ReplayGuard
 from rtctrl.telemetry.ring import Channel
-from rtctrl.telemetry.settings import TelemetryConfig
+from rtctrl.telemetry.settings import FoxgloveConfig, TelemetryConfig
 
 _BATCH = 512           # records moved out of the ring per step
 _IDLE_SLEEP = 0.002    # s, sidecar poll period when the ring is empty
@@ -89,7 +91,7 @@ NAME_CHECK_TIMEOUT = 1.0
 #: s a restarted sidecar waits for a subscriber before it publishes its restart event anyway.
 ANNOUNCE_WAIT = 10.0
 #: The sidecar's parts; each can fail alone (and "supervisor": the watcher thread itself).
-PARTS = ("recorder", "zenoh", "commands")
+PARTS = ("recorder", "zenoh", "commands", "foxglove")
 
 
 def _describe(exc: BaseException) -> str:
@@ -154,6 +156,8 @@ class _Setup:
     hist_bin: float
     hist_max: float
     loop_cpu: int | None
+    foxglove: FoxgloveConfig = FoxgloveConfig()
+    scene: Any = None          # rtctrl.telemetry.scene.SceneGeometry of the robot, or None (no scene)
 
 
 @dataclass(frozen=True)
@@ -200,21 +204,27 @@ class Sidecar:
     ``hist_max``: the loop's lateness histogram (``loop.hist_bin`` /
     ``hist_max``); ``loop_cpu``: the CPU the loop is pinned to
     (``loop.realtime.cpu``; None = not pinned), which the sidecar keeps off;
-    ``restarts``: restarts allowed (default ``telemetry.sidecar_restarts``).
+    ``restarts``: restarts allowed (default ``telemetry.sidecar_restarts``); ``foxglove``: the
+    ``foxglove`` section (None = off: no live server);
+    ``scene``: the robot's :class:`rtctrl.telemetry.scene.SceneGeometry` (built by the composition root
+    from the model) for the ``/rtctrl/scene`` and ``/rtctrl/tf`` channels of the recording and the live
+    server (None = none).
 
     For the loop (plain attribute reads, RT-safe): :attr:`lost` is True from
     a sidecar's death (or hang) until a restarted one is ready, and for good
     once the restarts are used up; :attr:`lost_since` is the CLOCK_MONOTONIC
     time it became True (None while not lost). A clean :meth:`stop` leaves
     :attr:`lost` False. :attr:`failures` maps a part that failed
-    (``recorder``, ``zenoh``, ``commands``) to its one-line reason.
+    (``recorder``, ``zenoh``, ``commands``, ``foxglove``) to its one-line reason.
     """
 
     def __init__(self, telemetry: TelemetryConfig, recording: RecordingConfig, *, record_path: Path | None,
                  config_doc: dict[str, Any], run_info: dict[str, Any], hist_bin: float, hist_max: float,
-                 loop_cpu: int | None, restarts: int | None = None) -> None:
+                 loop_cpu: int | None, restarts: int | None = None, foxglove: FoxgloveConfig | None = None,
+                 scene: Any = None) -> None:
         self._setup = _Setup(telemetry, recording, None if record_path is None else Path(record_path),
-                             dict(config_doc), dict(run_info), float(hist_bin), float(hist_max), loop_cpu)
+                             dict(config_doc), dict(run_info), float(hist_bin), float(hist_max), loop_cpu,
+                             foxglove or FoxgloveConfig(), scene)
         # pickled once, here: a restart in the watcher thread must not hold the GIL to pickle the design
         self._blob = pickle.dumps(self._setup, protocol=pickle.HIGHEST_PROTOCOL)
         self._max_restarts = telemetry.sidecar_restarts if restarts is None else int(restarts)
@@ -530,7 +540,8 @@ class Sidecar:
         died = bool(self.gaps) or out["sidecar"] != "ok"
         data_lost = died or "recorder" in failures or rec.dropped > 0 or chan.events.dropped > 0 \
             or (unrecorded is not None and unrecorded > 0)
-        telemetry_lost = tcfg.enabled and (died or "zenoh" in failures)
+        telemetry_lost = (tcfg.enabled and (died or "zenoh" in failures)) \
+            or (self._setup.foxglove.enabled and (died or "foxglove" in failures))
         stop_path_lost = tcfg.enabled and tcfg.commands and (died or "zenoh" in failures or "commands" in failures
                                                             or replies_dropped > 0)
         out.update(
@@ -568,8 +579,8 @@ class _Consumer:
     """State of the sidecar process (everything here runs off the real-time path).
 
     ``report(kind, detail)`` tells the loop's process (the pipe): "failure" (part, text) and "seen"
-    (replay entries). The start order matters: the zenoh session first (port, name), the recording
-    file last, so that a start that fails creates no file.
+    (replay entries). The start order matters: the zenoh session first (port, name), then the Foxglove
+    server (port), the recording file last, so that a start that fails creates no file.
     """
 
     def __init__(self, chan: Channel, setup: _Setup, part: _Part | None = None,
@@ -594,6 +605,7 @@ class _Consumer:
         self.session: Any = None
         self.publisher: Any = None
         self.plane: Any = None
+        self.live: Any = None
         self.recorder: Any = None
         self.stats = DeadlineStats(setup.hist_bin, setup.hist_max, keep=STATS_KEEP)
         self._chunks = 0
@@ -618,22 +630,47 @@ class _Consumer:
                     self.plane = CommandPlane(self.session, tcfg, chan, self.own_event,
                                               replay=ReplayGuard(part.replay),
                                               on_admit=lambda entries: self.report_up("seen", entries))
+            live_error = self._start_live(setup, part) if setup.foxglove.enabled else None
             if part.record_path is not None:
                 self._open_recorder(setup, part, run_info)
         except BaseException:
             self._close_zenoh()
+            self._close_live()
             raise
+        if live_error is not None:
+            self.part_failed("foxglove", live_error)   # now that the recorder can keep the event
+
+    def _start_live(self, setup: _Setup, part: _Part) -> Exception | None:
+        """Start the Foxglove server: the run's start fails when it cannot (one line naming the key, no
+        file yet); a restart goes on without it (the error returned)."""
+        from rtctrl.telemetry.foxglove_live import LiveServer
+
+        try:
+            self.live = LiveServer(setup.foxglove, name=self.tcfg.name, scene=setup.scene)
+        except Exception as exc:
+            if part.index == 1:
+                raise
+            return exc
+        host = setup.foxglove.host
+        print(f"rtctrl sidecar: Foxglove live view on ws://{f'[{host}]' if ':' in host else host}:{self.live.port}",
+              file=sys.stderr, flush=True)
+        return None
 
     def _open_recorder(self, setup: _Setup, part: _Part, run_info: dict[str, Any]) -> None:
         from rtctrl.recording.writer import Recorder
 
         assert part.record_path is not None
+        scene = None
+        if setup.scene is not None and setup.recording.scene_rate > 0:
+            from rtctrl.telemetry.scene import SceneFeed
+
+            scene = SceneFeed(setup.scene, setup.recording.scene_rate)
         try:
             self.recorder = Recorder(part.record_path, config_doc=setup.config_doc, design=run_info.get("design"),
                                      host=run_info.get("host"),
                                      run_info={k: v for k, v in run_info.items() if k not in ("design", "host")},
                                      settings=setup.recording, hist_bin=setup.hist_bin, hist_max=setup.hist_max,
-                                     stats_keep=STATS_KEEP)
+                                     stats_keep=STATS_KEEP, foxglove_log=True, scene=scene)
         except Exception as exc:
             if part.index == 1:
                 raise                       # the run's start fails: one line, no file
@@ -691,6 +728,9 @@ class _Consumer:
             self._close_zenoh()
             line = f"zenoh session failed: {text}; telemetry" + (" and remote commands" if had_plane else "") \
                 + " stop here, the recording goes on"
+        elif part == "foxglove":
+            self._close_live()
+            line = f"Foxglove server failed: {text}; the live view stops here, the rest goes on"
         else:
             plane, self.plane = self.plane, None
             if plane is not None:
@@ -715,6 +755,14 @@ class _Consumer:
                     obj.close()
                 except Exception:  # noqa: BLE001 - a broken session: nothing more to do
                     pass
+
+    def _close_live(self) -> None:
+        live, self.live = self.live, None
+        if live is not None:
+            try:
+                live.close()
+            except Exception:  # noqa: BLE001 - a broken server: nothing more to do
+                pass
 
     def _flushed(self) -> None:
         """Note a closed chunk: every record written so far is in the OS's hands."""
@@ -757,6 +805,11 @@ class _Consumer:
             self.last[...] = self.buf[n - 1]
             self.have_last = True
             self.period_records += n
+            if self.live is not None:
+                try:
+                    self.live.records(self.buf, n)
+                except Exception as exc:  # noqa: BLE001
+                    self.part_failed("foxglove", exc)
         while (ev := self.chan.events.pop()) is not None:
             try:
                 data = json.loads(ev["data"]) if ev["data"] else None
@@ -803,6 +856,11 @@ class _Consumer:
                 self.publisher.event(t, kind, text, data)
             except Exception as exc:  # noqa: BLE001
                 self.part_failed("zenoh", exc)
+        if self.live is not None:
+            try:
+                self.live.event(t, kind, text, data)
+            except Exception as exc:  # noqa: BLE001
+                self.part_failed("foxglove", exc)
 
     def own_event(self, kind: str, text: str, data: dict) -> None:
         """An event of the sidecar itself (command plane, failures), stamped with the last record's time
@@ -819,6 +877,8 @@ class _Consumer:
         if self.plane is not None:
             out.update(commands_accepted=self.plane.accepted, commands_rejected=self.plane.rejected,
                        commands_in_flight=self.plane.in_flight())
+        if self.live is not None:
+            out["foxglove_sent"] = dict(self.live.counters)
         if self.failures:
             out["failures"] = dict(self.failures)
         return out
@@ -854,6 +914,11 @@ class _Consumer:
                 self.publisher.status(status)
             except Exception as exc:  # noqa: BLE001
                 self.part_failed("zenoh", exc)
+        if self.live is not None:
+            try:
+                self.live.status(status)
+            except Exception as exc:  # noqa: BLE001
+                self.part_failed("foxglove", exc)
         if self.recorder is not None and status["t"] is not None:
             try:
                 self.recorder.write_status(status)
@@ -870,7 +935,8 @@ class _Consumer:
         return {"name": self.tcfg.name, "deadline": self.deadline(), "counters": self.counter_block()}
 
     def finish(self) -> dict:
-        """Close command plane, recorder, publisher, session (each on its own); the final counters."""
+        """Close command plane, recorder, publisher, session, Foxglove server (each on its own); the final
+        counters."""
         summary = self.deadline()
         if self.plane is not None:
             try:
@@ -881,6 +947,7 @@ class _Consumer:
         counters = self.counter_block()
         self.plane = None
         if self.recorder is not None:
+            counters["recording_files"] = [str(p) for p in self.recorder.files]   # with rotation: several
             try:
                 self.recorder.close({"sidecar": counters})
             except Exception as exc:  # noqa: BLE001 - e.g. no space left for the footer
@@ -889,6 +956,7 @@ class _Consumer:
                 self.chan.set("durable", self._written_upto)
         durable_records = self.chan.get("durable") - self._part_start if self.part.record_path is not None else 0
         self._close_zenoh()
+        self._close_live()
         counters["deadline"] = summary
         counters["failures"] = dict(self.failures)
         counters["part"] = self.part.index
