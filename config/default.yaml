@@ -167,7 +167,7 @@ telemetry:                      # zenoh keys rtctrl/<name>/{telemetry,status,eve
   connect: []                   # endpoints the daemon connects to (e.g. a zenoh router tcp/10.0.0.2:7447)
   multicast_scouting: false     # zenoh multicast scouting (LAN discovery)
   gossip_scouting: false        # zenoh gossip scouting (peers learn of peers through peers)
-  zenoh_config: null            # path of a zenoh JSON5 file used instead of mode/listen/connect/scouting (e.g. config/zenoh-acl.json5)
+  zenoh_config: null            # path of a zenoh JSON5 file used instead of mode/listen/connect/scouting (e.g. zenoh-acl.json5; relative = beside this file)
   decimation: 1                 # cycles, publish every N-th record on .../telemetry (>= 1; the recorder gets every record)
   status_period: 1.0            # s, period of .../status (> 0, <= 60)
   ring_capacity: 8192           # records, shared-memory ring loop -> sidecar; a sidecar this far behind drops (counted) (>= 16)

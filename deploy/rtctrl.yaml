@@ -19,7 +19,7 @@ loop:
   overrun: skip                 # real drives: keep the deadline phase, skip late cycles (counted)
   realtime:
     sched_fifo: true            # SCHED_FIFO (the unit gives CAP_SYS_NICE and LimitRTPRIO=80)
-    priority: 80                # = CPUSchedulingPriority of the unit
+    priority: 80                # <= LimitRTPRIO of the unit
     mlockall: true              # no page faults in the loop (CAP_IPC_LOCK, LimitMEMLOCK=infinity)
     cpu: 3                      # the isolated CPU (isolcpus=3 nohz_full=3); in the unit's CPUAffinity
 

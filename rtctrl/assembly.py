@@ -198,7 +198,7 @@ def disturbance_filter(cfg: Config, design: RobotDesigns | None = None) -> Shapi
 
     ``worst_case[:KIND]``: the worst-case filter (:func:`rtctrl.aniso.norms.worst_case_filter`)
     at level ``design.a`` of the closed loop w -> z of the KIND output-feedback design
-    (``design``, loaded when None), computed once per process. Not RT.
+    (from ``design``, else loaded: that design only), computed once per process. Not RT.
     """
     from rtctrl.model.disturbance import ShapingFilter, shaping_filter
 
@@ -208,10 +208,13 @@ def disturbance_filter(cfg: Config, design: RobotDesigns | None = None) -> Shapi
     from rtctrl.aniso.norms import worst_case_filter
     from rtctrl.aniso.synthesis import output_feedback_closed_loop
 
-    dz = load_design(cfg) if design is None else design
-    key = (dz.key, d.worst_case_kind, float(cfg.design.a))
+    kind = d.worst_case_kind
+    dz = design
+    if dz is None or kind not in dz.output_feedback:          # only the loop it needs
+        dz = load_design(cfg, needed={(kind, "output_feedback")})
+    key = (dz.key, kind, float(cfg.design.a))
     if key not in _WORST_CASE:
-        of = dz.output_feedback[d.worst_case_kind]
+        of = dz.output_feedback[kind]
         G, _ = worst_case_filter(output_feedback_closed_loop(dz.plant, of.A_c, of.B_c, of.C_c, of.D_c),
                                  float(cfg.design.a))
         _WORST_CASE[key] = ShapingFilter(*G.arrays())

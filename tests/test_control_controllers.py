@@ -210,8 +210,9 @@ def test_reference_window_from_the_table_and_past_it_are_the_same():
 
 def test_anytime_fallback_follows_the_last_plan_with_state_feedback():
     """u_k = U_j + K_x (x̂_k − x̂_{k0+j|k0}) for j = k − k0 < N, the predicted state from the
-    closed form A^j x0 + Σ_{i<j} A^{j−1−i} B u_i (the follower steps the recursion lazily, also
-    across skipped indices); before any plan and past the horizon the static law runs."""
+    closed form A^j x0 + Σ_{i<j} A^{j−1−i} B u_i of the plan as applied (its first move the
+    limited one, the later ones clipped to the box); the follower steps the recursion lazily,
+    also across skipped periods; before any plan and past the horizon the static law runs."""
     from rtctrl.control.controllers import AnytimeSolve
     from rtctrl.control.ha_laws import ReferenceLaw
 
@@ -220,6 +221,10 @@ def test_anytime_fallback_follows_the_last_plan_with_state_feedback():
     A = 0.9 * np.eye(n) + 0.05 * rng.standard_normal((n, n))
     B = rng.standard_normal((n, m))
     U = rng.standard_normal(N * m)
+    u_max = 1.5
+    first = np.clip(U[:m], -0.2, 0.2)                          # the limiter's first move
+    applied = np.clip(U, -u_max, u_max)
+    applied[:m] = first
     x0, r = rng.standard_normal(n), rng.standard_normal(2)
     law = ReferenceLaw(rng.standard_normal((m, n)), rng.standard_normal((m, 2)))
     anytime = AnytimeSolve(law, n, m, N)
@@ -230,21 +235,23 @@ def test_anytime_fallback_follows_the_last_plan_with_state_feedback():
 
     def predicted(j):
         mp = np.linalg.matrix_power
-        return mp(A, j) @ x0 + sum((mp(A, j - 1 - i) @ B @ U[i * m:(i + 1) * m] for i in range(j)), np.zeros(n))
+        return mp(A, j) @ x0 + sum((mp(A, j - 1 - i) @ B @ applied[i * m:(i + 1) * m] for i in range(j)),
+                                   np.zeros(n))
 
     x = rng.standard_normal(n)
     anytime.follow(3, x, r, out)                               # no plan yet
     np.testing.assert_allclose(out, static(x), rtol=1e-13)
-    anytime.remember(10, x0, A, B, U)
+    anytime.remember(10, x0, A, B, U, first, u_max)
+    assert (np.abs(U) > u_max).any() and (np.abs(U[:m]) > 0.2).any()    # both limits act
     for j in (0, 1, 4, 5):                                     # 2, 3 skipped
         e = 1e-2 * rng.standard_normal(n)
         anytime.follow(10 + j, predicted(j) + e, r, out)
-        np.testing.assert_allclose(out, U[j * m:(j + 1) * m] + law.K_x @ e, rtol=1e-11, atol=1e-13)
+        np.testing.assert_allclose(out, applied[j * m:(j + 1) * m] + law.K_x @ e, rtol=1e-11, atol=1e-13)
     anytime.follow(10 + N, x, r, out)                          # past the plan's horizon
     np.testing.assert_allclose(out, static(x), rtol=1e-13)
-    anytime.remember(20, x0, A, B, U)                          # a new plan restarts the prediction
+    anytime.remember(20, x0, A, B, U, first, u_max)            # a new plan restarts the prediction
     anytime.follow(22, predicted(2), r, out)
-    np.testing.assert_allclose(out, U[2 * m:3 * m], rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(out, applied[2 * m:3 * m], rtol=1e-11, atol=1e-13)
     anytime.reset()
     anytime.follow(21, x, r, out)
     np.testing.assert_allclose(out, static(x), rtol=1e-13)

@@ -223,6 +223,8 @@ def test_record_goes_through_the_sidecar_and_matches_the_live_statistics(tmp_pat
                                s["tracking_rms"], rtol=1e-9)
     kinds = [e.get("kind") for e in rec.events]
     assert "realtime" in kinds
+    # the start-up gate's timing certificate, whole (it once overflowed the event slot: verdict only)
+    assert rec.metadata["rtctrl.certificate"]["data"] == s["certificate"]
     design = rec.metadata["rtctrl.design"]                # gains + synthesis records of the design used
     assert np.shape(design["reference/ha"]["K_x"]) == (4, 4) and design["reference/ha"]["record"]["gamma"] > 0
     assert design["a"] == config.default().design.a and len(design["key"]) > 8

@@ -55,7 +55,7 @@ def test_the_unit_grants_what_the_control_pc_config_asks_for():
     cfg = config.load(ROOT / "deploy" / "rtctrl.yaml")
     rt = cfg.loop.realtime
     assert rt.sched_fifo and rt.mlockall and cfg.drives.interface == "socketcan" and cfg.telemetry.commands
-    assert s["CPUSchedulingPolicy"] == "fifo" and int(s["CPUSchedulingPriority"]) == rt.priority
+    assert "CPUSchedulingPolicy" not in s          # the start-up (design solves) is not real time;
     assert int(s["LimitRTPRIO"]) >= rt.priority and s["LimitMEMLOCK"] == "infinity"
     assert set(s["AmbientCapabilities"].split()) == {"CAP_SYS_NICE", "CAP_IPC_LOCK"}
     assert set(s["CapabilityBoundingSet"].split()) == {"CAP_SYS_NICE", "CAP_IPC_LOCK"}

@@ -137,6 +137,26 @@ def test_a_stall_shorter_than_the_command_age_limit_is_an_event_a_longer_one_a_s
     assert res.final["state"] in ("INACTIVE", "FAULT")
 
 
+def test_many_stalls_are_all_counted_but_their_events_are_rate_limited():
+    """A host that stalls every few cycles must not flood the event ring (its overflow is lost
+    data, exit 4): every stall is counted, one ``stall`` event per STALL_EVENT_SPACING at most,
+    each carrying the count so far."""
+    from rtctrl.loop.runner import STALL_EVENT_SPACING
+
+    n = 1500                                                   # 3 s at T = 2 ms
+    cost = {k: 3.5 for k in range(10, n, 7)}                   # a 3.5 T cycle every 7th: ~200 stalls
+    res, recs, _ = _run("skip", cost, n=n, max_command_age=0.05)
+    assert res.reason == "completed"
+    events = [e for e in res.events if e[1] == "stall"]
+    gaps = np.diff(recs["t_wake"])
+    assert res.stalls == int((gaps > 2 * T + 1e-12).sum()) > 100
+    assert 1 <= len(events) <= n * T / STALL_EVENT_SPACING + 1
+    times = [e[0] for e in events]
+    assert all(b - a >= STALL_EVENT_SPACING for a, b in zip(times, times[1:]))
+    counts = [e[3]["stalls"] for e in events]
+    assert counts == sorted(counts) and counts[0] == 1
+
+
 def test_deadlines_are_absolute_and_skip_to_the_first_future_one():
     d = Deadlines(0.001, "skip")
     d.start(100.0)

@@ -207,6 +207,9 @@ def test_names_sort_in_time_and_keep_the_restart_naming(tmp_path):
     for ok in ("rtctrl-20260101-000000.mcap", "rtctrl-20260101-000000-2.mcap", "rtctrl-20260101-000000-3.1.mcap",
                "rtctrl-20260101-000000-2_000004.mcap", "rtctrl-20260101-000000-1.mcap"):
         assert regex.fullmatch(ok), ok
+    _touch(segment_path(first, 1), 10, 1e9)                   # a name taken: the segment gets ".1"
+    taken = segment_path(first, 1)
+    assert taken.name == "rtctrl-20260101-000000_000001.1.mcap" and regex.fullmatch(taken.name)   # retention sees it
     for bad in ("rtctrl-2026.mcap", "other.mcap", "rtctrl-20260101-000000.mcap.bak", "x/rtctrl-20260101-000000.mcap"):
         assert not regex.fullmatch(bad), bad
 

@@ -15,7 +15,7 @@ import pytest
 from rtctrl.errors import TelemetryError
 from rtctrl.record import CYCLE_DTYPE, new_records
 from rtctrl.telemetry.commands import Command
-from rtctrl.telemetry.ring import Channel, RingError, SpscRing
+from rtctrl.telemetry.ring import EVENT_DATA_BYTES, Channel, RingError, SpscRing
 from rtctrl.telemetry.sidecar import RingSink
 
 
@@ -82,10 +82,10 @@ def test_capacity_and_attach_errors():
 def test_events_are_truncated_and_flagged(channel):
     sink = RingSink(channel)
     sink.push_event(1.5, "safety", "x" * 300, {"cycle": 7})
-    sink.push_event(2.0, "big", "data too big", {"blob": "y" * 600})
+    sink.push_event(2.0, "big", "data too big", {"blob": "y" * (EVENT_DATA_BYTES + 1)})
     sink.push_event(2.5, "ok", "fits", None)
     a, b, c = (channel.events.pop() for _ in range(3))
-    assert a["t"] == 1.5 and a["text"] == b"x" * 200 and a["truncated"] and a["data"] == b'{"cycle": 7}'
+    assert a["t"] == 1.5 and a["text"] == b"x" * 200 and a["truncated"] and a["data"] == b'{"cycle":7}'
     assert b["data"] == b"" and b["truncated"]
     assert c["kind"] == b"ok" and not c["truncated"] and c["data"] == b""
     for _ in range(6):

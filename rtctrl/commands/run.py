@@ -32,7 +32,7 @@ Stopping and exit codes:
   ``rtctrl: error: ...`` (printed by :mod:`rtctrl.cli`); exit 1.
 * the run ended (completed or stopped) but lost data or its remote stop path on the
   way (the recorder failed, e.g. a full disk; a sidecar died and was restarted; records
-  were dropped; the zenoh part failed): one line ``rtctrl: run ended with data_lost ...``
+  were dropped; the zenoh or the Foxglove part failed): one line ``rtctrl: run ended with data_lost ...``
   on stderr; exit 4. A safety stop keeps exit 3.
 
 With the command plane (``telemetry.commands: true``) the start is the same
@@ -183,6 +183,7 @@ def _notifier(cfg: Config) -> Notifier | None:
 
     notifier = Notifier.from_environ()
     if notifier is not None and notifier.watchdog is not None and notifier.watchdog <= 2 * cfg.loop.max_command_age:
+        notifier.shutdown()
         raise ConfigError("WatchdogSec", f"{notifier.watchdog:g} s (WATCHDOG_USEC) must be more than twice "
                           f"loop.max_command_age ({cfg.loop.max_command_age:g} s): raise WatchdogSec in the unit")
     return notifier

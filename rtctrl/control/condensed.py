@@ -41,6 +41,18 @@ from scipy.linalg import lapack
 from rtctrl.errors import ControlError
 
 
+def powers_into(P: np.ndarray, A: np.ndarray) -> None:
+    """P[j] = A^j for j = 1..N into P (N+1, n, n) (P[0] is left as it is, the identity), by
+    doubling: about log2(N) batched matmuls instead of N. RT-safe."""
+    N = P.shape[0] - 1
+    P[1] = A
+    s = 1
+    while s < N:                                              # P[s+1..2s] = P[1..s] @ A^s
+        hi = min(2 * s, N)
+        np.matmul(P[1:hi - s + 1], P[s], out=P[s + 1:hi + 1])
+        s = hi
+
+
 class CondensedProblem:
     """H, g of J(U) = UᵀHU − 2gᵀU + bᵀb and their Cholesky solve (module docstring).
 
@@ -135,12 +147,7 @@ class CondensedProblem:
         Raises ControlError when H is not positive definite (not for q_u > 0).
         """
         P, N = self._P, self.N
-        P[1] = A
-        s = 1
-        while s < N:                                          # P[s+1..2s] = P[1..s] @ A^s
-            hi = min(2 * s, N)
-            np.matmul(P[1:hi - s + 1], P[s], out=P[s + 1:hi + 1])
-            s = hi
+        powers_into(P, A)
         np.matmul(self._W, P, out=self._OP)
         np.matmul(self._OP[:N], B, out=self._OPB)
         np.take(self._blk, self._y_idx, out=self._Y.reshape(-1), mode="clip")

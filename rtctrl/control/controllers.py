@@ -26,6 +26,7 @@ from rtctrl.control.estimator import Estimator
 from rtctrl.control.ha_laws import AttenuationController, ReferenceLaw
 from rtctrl.control.mpc import MpcProblem
 from rtctrl.control.torque_limits import TorqueLimiter, saturate
+from rtctrl.errors import ControlError
 from rtctrl.record import SolverStatus
 
 C_POS = np.hstack([np.eye(2), np.zeros((2, 2))])   # y = C x: the tool position
@@ -60,7 +61,9 @@ class EstimatingController(Controller):
         self.u_a = np.zeros(4)
         self.status = int(SolverStatus.NONE)
         self.sqrt_j = 0.0
-        self.k = 0                                  # this cycle's reference (deadline) index
+        #: periods since reset(): +1 per update, +n per elapse(n) (wall time, whatever the
+        #: reference index does: it stands still while the trajectory is held)
+        self.periods = 0
         self._x0 = np.zeros(n)
 
     def reset(self, theta0: np.ndarray, t0: float) -> None:
@@ -71,11 +74,12 @@ class EstimatingController(Controller):
         n = int(np.ceil(float(self.reference.t_end) / self.Ts)) + self._Rbuf.shape[0] + 1
         self._table = self.reference.positions(np.arange(n) * self.Ts)
         self.u[:] = self.u_r[:] = self.u_a[:] = 0.0
+        self.periods = 0
         self._reset_law()
 
     def update(self, k: int, fb: Any, rec: Any) -> np.ndarray:
         est = self.estimator
-        self.k = k
+        self.periods += 1
         y = self.robot.fk(fb.angle)
         x = est.correct(y)
         self.robot.sdc_discrete_into(est.linearisation_point, self.Ts, self.A, self.B)
@@ -102,6 +106,7 @@ class EstimatingController(Controller):
         """Predict the estimate through ``periods`` skipped periods with the held command u_k
         (x̂_{k+1+s|k}: the plant ran u_k over them) and the last model A_k, B_k. RT-safe."""
         est = self.estimator
+        self.periods += periods
         est.nu[:] = 0.0                       # no measurement in the skipped periods
         for _ in range(periods):
             est.predict(self.A, self.B, self.u, self.u_r)
@@ -136,11 +141,13 @@ class AnytimeSolve:
 
         u_k = U_j + K_x (x̂_{k|k} − x̂_{k0+j|k0}),   j = k − k0 < N
 
-    where U = [u_{k0}; ..; u_{k0+N−1}] and the predicted states x̂_{k0+j|k0} come from the
-    plan's own model (A_{k0}, B_{k0}). The deviation from the plan then obeys
-    e_{k+1} = (A + B K_x) e_k, the closed loop the offline design certifies, and the plan
-    keeps the MPC's preview of the reference (the static law's K_r lags by mm). Past the
-    plan's horizon (or before any solve) the static law u = K_x x̂ + K_r r_k runs. Both cost
+    where k counts control periods (wall time, skipped ones included), U = [u_{k0}; ..;
+    u_{k0+N−1}] is the plan as applied (its first move limited, the others clipped to the box)
+    and the predicted states x̂_{k0+j|k0} come from the plan's own model (A_{k0}, B_{k0}).
+    The deviation from the plan then obeys e_{k+1} = (A + B K_x) e_k, the closed loop the
+    offline design certifies, and the plan keeps the MPC's preview of the reference (the
+    static law's K_r lags by mm). Past the plan's horizon (or before any solve) the static
+    law u = K_x x̂ + K_r r_k runs. Both cost
     a few µs. The solve's duration is measured online (:class:`~rtctrl.budget.TimeBudget`).
     With a simulated clock no time passes inside a cycle, so the solve always runs (offline
     runs are deterministic).
@@ -151,10 +158,12 @@ class AnytimeSolve:
         self.budget = TimeBudget()
         self.N, self.m = N, m
         self._U = np.zeros(N * m)           # the last solved plan
+        self._moves = self._U.reshape(N, m)  # (view) its moves
         self._A = np.zeros((n, n))          # its model
         self._B = np.zeros((n, m))
         self._xp = np.zeros(n)              # x̂_{k0+j|k0}, advanced lazily
         self._t = np.zeros(n)
+        self._w = np.zeros(n)
         self._k0 = 0                        # deadline index of the plan's first move
         self._j = -1                        # index of _xp in the plan; -1: no plan
 
@@ -174,33 +183,36 @@ class AnytimeSolve:
         """Account one solve's duration. RT-safe."""
         self.budget.observe(seconds)
 
-    def remember(self, k: int, x: np.ndarray, A: np.ndarray, B: np.ndarray, U: np.ndarray) -> None:
-        """Keep the plan U (Nm,) solved at deadline index ``k`` from x̂ (n,) with (A, B). RT-safe."""
+    def remember(self, k: int, x: np.ndarray, A: np.ndarray, B: np.ndarray, U: np.ndarray,
+                 first: np.ndarray, u_max: float) -> None:
+        """Keep the plan U (Nm,) solved at period ``k`` from x̂ (n,) with (A, B), as applied: its
+        first move is ``first`` (m,) (the limited one), the later ones clipped to ±u_max. RT-safe."""
         if self.fallback is None:
             return
-        np.copyto(self._U, U)
+        np.clip(U, -u_max, u_max, out=self._U)
+        self._U[:self.m] = first
         np.copyto(self._A, A)
         np.copyto(self._B, B)
         np.copyto(self._xp, x)
         self._k0, self._j = k, 0
 
     def follow(self, k: int, x: np.ndarray, r: np.ndarray, out: np.ndarray) -> None:
-        """The fallback command for deadline index ``k`` into ``out`` (m,), unsaturated. RT-safe."""
+        """The fallback command for period ``k`` into ``out`` (m,), unsaturated. RT-safe."""
         law = self.fallback
         assert law is not None
         j = k - self._k0
         if self._j < 0 or not self._j <= j < self.N:
             law(x, r, out)                                    # no plan left: the static law
             return
-        m, U = self.m, self._U
+        moves = self._moves
         while self._j < j:                                    # x̂_{i+1} = A x̂_i + B u_i
             np.matmul(self._A, self._xp, out=self._t)
-            self._t += self._B @ U[self._j * m:(self._j + 1) * m]
-            self._xp[:] = self._t
+            np.matmul(self._B, moves[self._j], out=self._w)
+            np.add(self._t, self._w, out=self._xp)
             self._j += 1
         np.subtract(x, self._xp, out=self._t)
         np.matmul(law.K_x, self._t, out=out)
-        out += U[j * m:(j + 1) * m]
+        out += moves[j]
 
 
 class MpcController(EstimatingController):
@@ -233,7 +245,7 @@ class MpcController(EstimatingController):
     def fallback_law(self, x: np.ndarray, out: np.ndarray) -> None:
         """The anytime fallback (:meth:`AnytimeSolve.follow`) into ``out``, saturated; status
         FALLBACK. RT-safe."""
-        self.anytime.follow(self.k, x, self.R[0], out)
+        self.anytime.follow(self.periods, x, self.R[0], out)
         saturate(out, self.u_max)
         self.status, self.sqrt_j = int(SolverStatus.FALLBACK), 0.0
 
@@ -249,15 +261,15 @@ def _solve_into(ctl: Any, x: np.ndarray, u: np.ndarray, offset: np.ndarray | Non
     try:
         pb.build(ctl.A, ctl.B)
         U, sj = pb.solve(x, ctl.R)
-    except np.linalg.LinAlgError:
+        if anytime.fallback is not None and not (np.isfinite(sj) and np.isfinite(U[:4]).all()):
+            return False
+        u[:] = U[:4]
+        ctl.status, ctl.sqrt_j = ctl.limiter.limit(pb, u, offset, sj)
+    except (np.linalg.LinAlgError, ControlError):        # a failed solve: the fallback's case
         if anytime.fallback is None:
             raise
         return False
-    if anytime.fallback is not None and not (np.isfinite(sj) and np.isfinite(U[:4]).all()):
-        return False
-    u[:] = U[:4]
-    ctl.status, ctl.sqrt_j = ctl.limiter.limit(pb, u, offset, sj)
-    anytime.remember(ctl.k, x, ctl.A, ctl.B, U)
+    anytime.remember(ctl.periods, x, ctl.A, ctl.B, U, u, ctl.u_max)
     anytime.took(ctl.now() - t0)
     return True
 
@@ -296,7 +308,7 @@ class MpcAttenuationController(EstimatingController):
         np.subtract(y, self.x_nom[:2], out=self._dy)          # δy = y − C x*
         self.att.output(self._dy, self.u_a)
         if not _solve_into(self, x, self.u_r, self.u_a):   # the plan or the certified static law
-            self.anytime.follow(self.k, x, self.R[0], self.u_r)
+            self.anytime.follow(self.periods, x, self.R[0], self.u_r)
             self.status, self.sqrt_j = int(SolverStatus.FALLBACK), 0.0
         np.add(self.u_r, self.u_a, out=self.u)
         saturate(self.u, self.u_max)                          # no-op unless u_a alone exceeds

@@ -67,7 +67,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import lapack
 
-from rtctrl.control.condensed import CondensedProblem
+from rtctrl.control.condensed import CondensedProblem, powers_into
 from rtctrl.errors import ControlError
 
 SOLVERS = ("cholesky", "qr", "reduced")
@@ -129,12 +129,7 @@ class Prediction:
         """Rebuild F (and L) and the blocks for this cycle's A (n,n), B (n,m); with ``gather``
         also the Toeplitz matrices G (and M). RT-safe."""
         P, N = self.P, self.N
-        P[1] = A
-        s = 1
-        while s < N:                                          # P[s+1..2s] = P[1..s] @ A^s
-            hi = min(2 * s, N)
-            np.matmul(P[1:hi - s + 1], P[s], out=P[s + 1:hi + 1])
-            s = hi
+        powers_into(P, A)
         np.matmul(self.C, P, out=self._CP)
         np.matmul(self._CP[:N], B, out=self.blocks_G[:N])
         if gather:

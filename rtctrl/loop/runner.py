@@ -98,6 +98,8 @@ _KEEP_MAX = 2_000_000
 _WARM_UP = 3
 #: Extra periods after the stop during which the final drive states are read.
 _SETTLE_CYCLES = 5
+#: s, at most one ``stall`` event per this interval (every stall is counted in ``stalls``)
+STALL_EVENT_SPACING = 0.5
 
 
 class StopRequest:
@@ -127,7 +129,8 @@ class RunResult:
     Nm), ``fault`` (4 bools), ``stale`` (cycles since each drive's last fresh
     sample: a silent drive's values are its last report), ``angle`` (rad),
     read for a few periods after the stop action. ``stalls`` counts the gaps between
-    two cycles longer than two periods (each also an event ``stall``), ``stall_max`` the
+    two cycles longer than two periods (an event ``stall`` at most every
+    ``STALL_EVENT_SPACING``, carrying the count so far), ``stall_max`` the
     longest (s); ``certificate`` is the start-up gate's timing certificate (None without
     a gate: simulated clock or ``loop.gate_seconds = 0``).
     """
@@ -361,6 +364,7 @@ class CycleLoop:
         stall_gap = 2.0 * period                    # a gap between two wakes longer than this is a stall
         stalls = 0
         stall_max = 0.0
+        stall_quiet = -math.inf                     # no stall event before this time (rate limit)
         write = TimeBudget()                        # the write's duration: reserved before the deadline
         t_cmd = now_ = clock.now()                  # when the drives got their newest command
         t_prev = now_ - period                      # the previous cycle's wake-up
@@ -397,9 +401,12 @@ class CycleLoop:
                     stalls += 1
                     if gap > stall_max:
                         stall_max = gap
-                    for sink in sinks:
-                        sink.push_event(t_wake, "stall", f"loop stalled {gap * 1e3:.1f} ms",
-                                        {"cycle": k, "gap_s": gap, "command_age_s": t_wake - t_cmd})
+                    if t_wake >= stall_quiet:          # at most one event per STALL_EVENT_SPACING: a
+                        stall_quiet = t_wake + STALL_EVENT_SPACING   # loaded host must not flood the
+                        for sink in sinks:                           # event ring (all are counted)
+                            sink.push_event(t_wake, "stall", f"loop stalled {gap * 1e3:.1f} ms",
+                                            {"cycle": k, "gap_s": gap, "command_age_s": t_wake - t_cmd,
+                                             "stalls": stalls})
                 code = SafetyCode.OK
                 text = ""
                 t_read = t_upd = t_done = now()
@@ -562,14 +569,14 @@ def timing_certificate(period: float, max_command_age: float, lateness: np.ndarr
     the p99 work stay within ``max_command_age`` (so the stalls seen are events, not stops;
     slow cycles in between are what the anytime fallback and the skip policy absorb). Not RT.
     """
-    def q(x: np.ndarray, p: float) -> float:
-        return float(np.percentile(x, p)) if x.size else 0.0
+    def q(x: np.ndarray, p: float) -> float:     # to the ns: the certificate fits one event
+        return round(float(np.percentile(x, p)), 9) if x.size else 0.0
 
     cert: dict[str, Any] = {
         "period": period, "cycles": int(lateness.size), "skipped": int(skipped),
         "lateness_p50": q(lateness, 50), "lateness_p99": q(lateness, 99), "lateness_p999": q(lateness, 99.9),
-        "lateness_max": float(lateness.max()) if lateness.size else 0.0,
-        "work_p50": q(work, 50), "work_p99": q(work, 99), "work_max": float(work.max()) if work.size else 0.0,
+        "lateness_max": q(lateness, 100),
+        "work_p50": q(work, 50), "work_p99": q(work, 99), "work_max": q(work, 100),
         "max_command_age": max_command_age, "platform": platform_facts(realtime),
     }
     fits = cert["work_p50"] <= period

@@ -35,7 +35,7 @@ APP = "rtctrl"
 _FIELDS = {"Y": r"\d{4}", "m": r"\d{2}", "d": r"\d{2}", "H": r"\d{2}", "M": r"\d{2}", "S": r"\d{2}",
            "y": r"\d{2}", "j": r"\d{3}", "s": r"\d+", "%": "%"}
 #: restart suffix -N (or -N.M) and rotation suffix _NNNNNN, each optional, before .mcap
-_SUFFIXES = r"(?:-\d+(?:\.\d+)?)?(?:_\d{%d})?\.mcap" % SEGMENT_DIGITS
+_SUFFIXES = r"(?:-\d+(?:\.\d+)?)?(?:_\d{%d}(?:\.\d+)?)?\.mcap" % SEGMENT_DIGITS
 
 
 def state_directory(env: Mapping[str, str] | None = None) -> Path:
@@ -58,15 +58,21 @@ def resolve_folder(folder: str | Path, env: Mapping[str, str] | None = None) -> 
     return path if path.is_absolute() else state_directory(env) / path
 
 
+def free_sibling(first: Path, tag: str) -> Path:
+    """``<stem><tag><suffix>`` beside ``first``, or ``<stem><tag>.<n><suffix>`` with the first
+    ``n`` that names no existing file."""
+    path = first.with_name(f"{first.stem}{tag}{first.suffix}")
+    n = 1
+    while path.exists():
+        path = first.with_name(f"{first.stem}{tag}.{n}{first.suffix}")
+        n += 1
+    return path
+
+
 def segment_path(first: Path, index: int) -> Path:
     """The file rotation number ``index`` (>= 1) of a part whose first file is ``first``:
     ``<stem>_<index:06d>.mcap`` beside it (``.<n>`` before the suffix if that name is taken)."""
-    path = first.with_name(f"{first.stem}_{index:0{SEGMENT_DIGITS}d}{first.suffix}")
-    n = 1
-    while path.exists():
-        path = first.with_name(f"{first.stem}_{index:0{SEGMENT_DIGITS}d}.{n}{first.suffix}")
-        n += 1
-    return path
+    return free_sibling(first, f"_{index:0{SEGMENT_DIGITS}d}")
 
 
 def pattern_regex(file_pattern: str) -> str:
@@ -86,7 +92,7 @@ def pattern_regex(file_pattern: str) -> str:
 
 def family_regex(file_pattern: str, first: Path | None = None) -> re.Pattern[str]:
     """Names retention may delete: ``file_pattern``'s, and ``first``'s stem, each with the restart and
-    rotation suffixes (``-N``, ``-N.M``, ``_NNNNNN``) and ``.mcap``."""
+    rotation suffixes (``-N``, ``-N.M``, ``_NNNNNN``, ``_NNNNNN.M``) and ``.mcap``."""
     stems = [pattern_regex(file_pattern)]
     if first is not None:
         stem = first.name[: -len(".mcap")] if first.name.endswith(".mcap") else first.stem

@@ -78,12 +78,12 @@ def _on_dask(fn: Callable[[Any], Any], tasks: Mapping[str, Any], on_result: Resu
         # failed runs are reported by this module
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                                silence_logs=logging.CRITICAL)
-        client = Client(cluster)
         mode = "localcluster"
     else:
-        client = Client(scheduler)
         mode = "scheduler"
+    client = None
     try:
+        client = Client(cluster if cluster is not None else scheduler)   # in the try: no leaked workers
         n_workers = len(client.scheduler_info()["workers"])
         futures = {client.submit(fn, task, key=f"rtctrl-study-{key}", pure=False): key
                    for key, task in tasks.items()}
@@ -99,6 +99,7 @@ def _on_dask(fn: Callable[[Any], Any], tasks: Mapping[str, Any], on_result: Resu
             bar.update(1)
         return {"mode": mode, "workers": n_workers}
     finally:
-        client.close()
+        if client is not None:
+            client.close()
         if cluster is not None:
             cluster.close()

@@ -102,13 +102,17 @@ class LiveServer:
                                     schema=foxglove.Schema(name=title, encoding="jsonschema",
                                                            data=json.dumps(schema).encode()))
 
-        self._feed = None if scene is None else SceneFeed(scene, cfg.scene_rate)
-        self._scene_ch = None if scene is None else SceneUpdateChannel(SCENE_TOPIC, context=self._ctx)
-        self._tf_ch = None if scene is None else FrameTransformChannel(TF_TOPIC, context=self._ctx)
-        self._log_ch = LogChannel(LOG_TOPIC, context=self._ctx)
-        self._cycle_ch = json_channel(CYCLE_TOPIC)
-        self._status_ch = json_channel(STATUS_TOPIC)
-        self._events_ch = json_channel(EVENTS_TOPIC)
+        try:                             # a half-built server must not keep the port
+            self._feed = None if scene is None else SceneFeed(scene, cfg.scene_rate)
+            self._scene_ch = None if scene is None else SceneUpdateChannel(SCENE_TOPIC, context=self._ctx)
+            self._tf_ch = None if scene is None else FrameTransformChannel(TF_TOPIC, context=self._ctx)
+            self._log_ch = LogChannel(LOG_TOPIC, context=self._ctx)
+            self._cycle_ch = json_channel(CYCLE_TOPIC)
+            self._status_ch = json_channel(STATUS_TOPIC)
+            self._events_ch = json_channel(EVENTS_TOPIC)
+        except BaseException:
+            self._server.stop()
+            raise
         self._cycle_period = 1.0 / cfg.cycle_rate
         self._next_cycle = -np.inf
         self.counters = {"scene": 0, "cycle": 0, "status": 0, "events": 0}

@@ -51,10 +51,13 @@ import numpy as np
 from rtctrl.errors import TelemetryError
 from rtctrl.record import CYCLE_DTYPE
 
+#: Bytes of an event's JSON ``data`` (the start-up gate's timing certificate is the largest:
+#: about 0.5-0.7 kB with the platform facts).
+EVENT_DATA_BYTES = 2048
 #: Event slot: ``t`` s (loop clock), short ``kind`` word, one ``text`` line,
 #: ``data`` = JSON object bytes (empty = None); ``truncated`` set when a field
 #: was cut to fit.
-EVENT_DTYPE = np.dtype([("t", "f8"), ("kind", "S32"), ("text", "S200"), ("data", "S512"),
+EVENT_DTYPE = np.dtype([("t", "f8"), ("kind", "S32"), ("text", "S200"), ("data", f"S{EVENT_DATA_BYTES}"),
                         ("truncated", "?")])
 #: Command slot: ``id`` (sidecar-chosen, > 0), ``verb`` (index into
 #: :data:`rtctrl.command_rules.VERBS`) and ``expires`` (CLOCK_MONOTONIC s, the same

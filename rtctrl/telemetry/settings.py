@@ -34,8 +34,9 @@ class TelemetryConfig:
     multicast_scouting: bool = setting(False, doc="zenoh multicast scouting (discovery of peers on the LAN)")
     gossip_scouting: bool = setting(False, doc="zenoh gossip scouting (peers learn of each other through peers)")
     zenoh_config: str | None = setting(None, doc="path of a zenoh JSON5 config file used instead of mode, "
-                                       "listen, connect and scouting (e.g. config/zenoh-acl.json5 for access "
-                                       "control); null = build it from those keys")
+                                       "listen, connect and scouting (e.g. zenoh-acl.json5, the shipped one for access "
+                                       "control; relative = to this configuration file's folder); null = build it "
+                                       "from those keys")
     decimation: int = setting(1, unit="cycles", doc="publish every N-th cycle record on rtctrl/<name>/telemetry "
                               "(1 = every cycle; the recorder always gets every cycle)", ge=1)
     status_period: float = setting(1.0, unit="s", doc="period of rtctrl/<name>/status", gt=0.0, le=60.0)

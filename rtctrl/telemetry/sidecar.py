@@ -72,9 +72,10 @@ import numpy as np
 from rtctrl.command_rules import VERBS
 from rtctrl.errors import RtctrlError, TelemetryError
 from rtctrl.record import CYCLE_DTYPE, SAFETY
+from rtctrl.recording.rotation import free_sibling
 from rtctrl.recording.settings import RecordingConfig
 from rtctrl.telemetry.commands import MAILBOX, REPLY_MARGIN, STOP_SLOTS, Command, ReplayEntry, ReplayGuard
-from rtctrl.telemetry.ring import Channel
+from rtctrl.telemetry.ring import EVENT_DATA_BYTES, Channel
 from rtctrl.telemetry.settings import FoxgloveConfig, TelemetryConfig
 
 _BATCH = 512           # records moved out of the ring per step
@@ -126,8 +127,8 @@ class RingSink:
             raw = str(value).encode(errors="replace")
             truncated |= len(raw) > size
             fields.append(raw[:size])
-        blob = b"" if data is None else json.dumps(data, default=str).encode()
-        if len(blob) > 512:
+        blob = b"" if data is None else json.dumps(data, default=str, separators=(",", ":")).encode()
+        if len(blob) > EVENT_DATA_BYTES:
             blob, truncated = b"", True
         self._events.push((t, fields[0], fields[1], blob, truncated))
 
@@ -482,7 +483,7 @@ class Sidecar:
 
         * ``ok`` (bool): nothing was lost (``not (data_lost or telemetry_lost or stop_path_lost)``);
           ``data_lost``: records or events missing from the recording, a sidecar death or a recorder
-          failure; ``telemetry_lost``: the zenoh part failed; ``stop_path_lost``: with the command plane
+          failure; ``telemetry_lost``: the zenoh or the Foxglove part failed; ``stop_path_lost``: with the command plane
           on, a time without a sidecar, a failed zenoh or command part, or a lost reply;
         * ``sidecar``: "ok", "died" or "timeout" (the last sidecar's end), ``exitcode``;
         * ``restarts``, ``files`` (recording files in order), ``gaps`` (one dict per death: ``part``,
@@ -566,12 +567,7 @@ class Sidecar:
 
 def _part_path(first: Path, index: int) -> Path:
     """``<stem>-<index>.mcap`` beside the run's first file (never an existing file)."""
-    path = first.with_name(f"{first.stem}-{index}{first.suffix}")
-    n = 1
-    while path.exists():
-        path = first.with_name(f"{first.stem}-{index}.{n}{first.suffix}")
-        n += 1
-    return path
+    return free_sibling(first, f"-{index}")
 
 
 # ---------------------------------------------------------------------------- sidecar process
@@ -713,7 +709,7 @@ class _Consumer:
 
     # -------------------------------------------------------------- failures of one part
     def part_failed(self, part: str, exc: BaseException | str) -> None:
-        """End ``part`` (recorder, zenoh or commands) only; say so loudly on every channel left."""
+        """End ``part`` (recorder, zenoh, commands or foxglove) only; say so loudly on every channel left."""
         if part in self.failures:
             return
         text = exc if isinstance(exc, str) else _describe(exc)
@@ -965,8 +961,11 @@ class _Consumer:
 
 
 def _yield_to_the_loop(nice: int, loop_cpu: int | None) -> None:
-    """Lower our priority by ``nice``, and keep off ``loop_cpu`` when the loop is pinned there
+    """Drop to SCHED_OTHER (a sidecar restarted by a SCHED_FIFO loop would inherit its policy),
+    lower our priority by ``nice``, and keep off ``loop_cpu`` when the loop is pinned there
     (2 cores: contention is the risk)."""
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:          # lowering needs no privilege
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     os.nice(nice)
     others = os.sched_getaffinity(0) - {loop_cpu}
     if loop_cpu is not None and others:
