@@ -176,8 +176,10 @@ def test_a_stall_within_the_command_age_limit_is_one_recorded_event(tmp_path):
     assert proc.returncode == 0, err
     s = json.loads((tmp_path / "e.json").read_text())
     stalls = [e for e in s["events"] if e["kind"] == "stall"]
-    assert s["reason"] == "completed" and s["stalls"] == len(stalls) >= 1
-    assert max(e["data"]["gap_s"] for e in stalls) >= 0.03 and s["stall_max"] >= 0.03
+    # every stall counted; an event for each one 25 % longer than any before, others at most every
+    # 0.5 s: the longest is among the events to within 25 %
+    assert s["reason"] == "completed" and s["stalls"] >= len(stalls) >= 1 and s["stall_max"] >= 0.03
+    assert max(e["data"]["gap_s"] for e in stalls) >= 0.8 * s["stall_max"]
     assert s["stats"]["skipped"] >= 10                     # time-true: the stalled deadlines were skipped
 
 

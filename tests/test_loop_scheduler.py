@@ -139,8 +139,8 @@ def test_a_stall_shorter_than_the_command_age_limit_is_an_event_a_longer_one_a_s
 
 def test_many_stalls_are_all_counted_but_their_events_are_rate_limited():
     """A host that stalls every few cycles must not flood the event ring (its overflow is lost
-    data, exit 4): every stall is counted, one ``stall`` event per STALL_EVENT_SPACING at most,
-    each carrying the count so far."""
+    data, exit 4): every stall is counted, one ``stall`` event per STALL_EVENT_SPACING at most
+    (but for one 25 % longer than any before: here only the first), each carrying the count so far."""
     from rtctrl.loop.runner import STALL_EVENT_SPACING
 
     n = 1500                                                   # 3 s at T = 2 ms

@@ -98,7 +98,8 @@ _KEEP_MAX = 2_000_000
 _WARM_UP = 3
 #: Extra periods after the stop during which the final drive states are read.
 _SETTLE_CYCLES = 5
-#: s, at most one ``stall`` event per this interval (every stall is counted in ``stalls``)
+#: s, at most one ``stall`` event per this interval, except for a stall 25 % longer than any
+#: before (every stall is counted in ``stalls``)
 STALL_EVENT_SPACING = 0.5
 
 
@@ -129,8 +130,8 @@ class RunResult:
     Nm), ``fault`` (4 bools), ``stale`` (cycles since each drive's last fresh
     sample: a silent drive's values are its last report), ``angle`` (rad),
     read for a few periods after the stop action. ``stalls`` counts the gaps between
-    two cycles longer than two periods (an event ``stall`` at most every
-    ``STALL_EVENT_SPACING``, carrying the count so far), ``stall_max`` the
+    two cycles longer than two periods (an event ``stall`` for one 25 % longer than any before,
+    else at most one per ``STALL_EVENT_SPACING``, carrying the count so far), ``stall_max`` the
     longest (s); ``certificate`` is the start-up gate's timing certificate (None without
     a gate: simulated clock or ``loop.gate_seconds = 0``).
     """
@@ -399,11 +400,14 @@ class CycleLoop:
                 t_prev = t_wake
                 if gap > stall_gap:                    # the loop was away: an event, not (yet) a stop
                     stalls += 1
+                    notable = gap > 1.25 * stall_max      # a quarter longer than any before
                     if gap > stall_max:
                         stall_max = gap
-                    if t_wake >= stall_quiet:          # at most one event per STALL_EVENT_SPACING: a
-                        stall_quiet = t_wake + STALL_EVENT_SPACING   # loaded host must not flood the
-                        for sink in sinks:                           # event ring (all are counted)
+                    # an event for a notably longer stall, else at most one per STALL_EVENT_SPACING:
+                    # a loaded host must not flood the event ring (every stall is counted)
+                    if notable or t_wake >= stall_quiet:
+                        stall_quiet = t_wake + STALL_EVENT_SPACING
+                        for sink in sinks:
                             sink.push_event(t_wake, "stall", f"loop stalled {gap * 1e3:.1f} ms",
                                             {"cycle": k, "gap_s": gap, "command_age_s": t_wake - t_cmd,
                                              "stalls": stalls})
