@@ -319,23 +319,22 @@ def test_a_flood_of_queries_does_not_stall_the_recording(tmp_path, daemons, zope
     col = Collector(z)
     connected(z, col, "pkm")
     d.go.set()
-    halt = threading.Event()
     counts = [0] * 4
+    per_thread = 40                        # a fixed flood, not a timed one: the test must not depend on speed
 
     def fire(i: int) -> None:
-        while not halt.is_set():
+        for _ in range(per_thread):
             for _ in z.get("rtctrl/pkm/cmd/enable", payload=b"[" * 900, timeout=5.0):
                 counts[i] += 1
 
     threads = [threading.Thread(target=fire, args=(i,)) for i in range(4)]
     for t in threads:
         t.start()
-    time.sleep(3.0)
-    halt.set()
     for t in threads:
-        t.join(10)
+        t.join(120)
     (r,) = send(z, "rtctrl/pkm/cmd/stop")
     assert r["_ok"]
     res = d.result_of_run()
     side = res["sidecar"]
-    assert sum(counts) > 100 and side["ok"] and side["ring_dropped"] == 0 and side["records_unrecorded"] == 0
+    assert sum(counts) == 4 * per_thread                  # every query answered
+    assert side["ok"] and side["ring_dropped"] == 0 and side["records_unrecorded"] == 0
