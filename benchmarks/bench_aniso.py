@@ -22,6 +22,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from rtctrl.assembly import resolved  # noqa: E402
+
 
 #: SCS needs 13-21 s (default 100000 iterations) on the H∞ problems and still ends
 #: "inaccurate"; the cap keeps the benchmark under 2 minutes.
@@ -56,7 +58,7 @@ def bench_design(reps: int) -> None:
     import rtctrl.config
     from rtctrl.aniso.robot_design import design_all
 
-    cfg = rtctrl.config.load(REPO / "config" / "default.yaml", ["design.cache=false"])
+    cfg = resolved(rtctrl.config.load(REPO / "config" / "default.yaml", ["design.cache=false"]))
     P = _plant(cfg)
     import cvxpy  # noqa: F401  (import outside the timing)
     totals, per = [], {}
@@ -87,7 +89,7 @@ def bench_solvers(reps: int) -> None:
     from rtctrl.aniso import synthesis as syn
     from rtctrl.aniso.classical import kalman
 
-    cfg = rtctrl.config.load(REPO / "config" / "default.yaml")
+    cfg = resolved(rtctrl.config.load(REPO / "config" / "default.yaml"))     # design.a: auto -> a number
     P = _plant(cfg)
     Ts, a = cfg.loop.period, cfg.design.a
     wgt = 1.0 / np.sqrt(np.diag(kalman(P).Sigma))  # same weighting as the robot design

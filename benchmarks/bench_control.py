@@ -319,8 +319,9 @@ def breakdown(ctl, fb_angle, reps: int = 2000) -> list[tuple[str, float, float]]
         "FK (4 encoders -> y)": lambda: ctl.robot.fk(fb_angle),
         "estimator correct + predict": lambda: (est.correct(y), est.predict(ctl.A, ctl.B, u, u)),
         "model update A(x), B(x) (ZOH)": lambda: ctl.robot.sdc_discrete_into(x, ctl.Ts, ctl.A, ctl.B),
-        "build (H, Cholesky factor)": lambda: pb.build(ctl.A, ctl.B),
-        "solve (g, b'b, dpotrs)": lambda: pb.solve(x, ctl.R),
+        f"build ({pb.solver}: {'nothing, all in solve' if pb.solver == 'riccati' else 'H, factor'})":
+            lambda: pb.build(ctl.A, ctl.B),
+        f"solve ({pb.solver})": lambda: pb.solve(x, ctl.R),
     }
     out = []
     for name, f in parts.items():
@@ -383,8 +384,55 @@ def before_after(args) -> int:
     for tag, rs in (("before", B), ("after", A)):
         designs = sorted({d for r in rs for d in r["meta"]["design"]})
         print(f"{tag}: api {rs[0]['meta']['api']}; design: {'; '.join(designs) or 'none needed'}")
+    if default in args.kinds:
+        key = f"update_{default}_us"
+        b99, a99 = bl.pct(bl.pooled(B, key), 99), bl.pct(bl.pooled(A, key), 99)
+        print(f"\ndefault controller {default}: p99 before {b99:.1f} µs, after {a99:.1f} µs "
+              f"(target <= {P99_TARGET_US:g} µs on a quiet machine: {'OK' if a99 <= P99_TARGET_US else 'MISSED'} "
+              f"in this run; {bl.loadavg()})")
+    print(startup_text())
     print(bl.loadavg())
     return 0
+
+
+P99_TARGET_US = 150.0   # issue 12: default controller p99 on a quiet machine
+
+_STARTUP_PROBE = """
+import json, time
+t0 = time.perf_counter()
+from rtctrl.control.mpc import MpcProblem
+from rtctrl import jit
+t1 = time.perf_counter()
+MpcProblem([[1, 0, 0, 0], [0, 1, 0, 0]], 4, 20, (1, 1), (1e-3,) * 4, solver="riccati")
+t2 = time.perf_counter()
+print(json.dumps(dict(jit.STARTUP["_riccati"], import_rtctrl_s=t1 - t0, first_problem_s=t2 - t1)))
+"""
+
+
+def startup_cost() -> list[dict]:
+    """Start-up of the compiled Riccati kernel in fresh interpreters: a cold numba cache (an empty
+    NUMBA_CACHE_DIR: compile), then the same directory warm (load). [{import_s, load_s, ...}] x 2."""
+    import json
+    import os
+    import subprocess
+    import tempfile
+
+    out = []
+    with tempfile.TemporaryDirectory(prefix="rtctrl-numba-") as d:
+        env = dict(os.environ, NUMBA_CACHE_DIR=d)
+        for _ in ("cold", "warm"):
+            res = subprocess.run([sys.executable, "-c", _STARTUP_PROBE], env=env, capture_output=True, text=True,
+                                 check=True, cwd=str(Path(__file__).resolve().parents[1]))
+            out.append(json.loads(res.stdout.strip().splitlines()[-1]))
+    return out
+
+
+def startup_text() -> str:
+    """One paragraph: the kernel's start-up, cold and warm cache."""
+    cold, warm = startup_cost()
+    return ("riccati kernel start-up (fresh interpreter, MpcProblem(solver='riccati') made before the first cycle): "
+            f"import numba {cold['import_s']:.2f} s; cold cache (compile) {cold['load_s']:.2f} s, "
+            f"warm cache (load) {warm['load_s']:.2f} s (cache hit: {warm['cached']})")
 
 
 def main() -> int:
@@ -428,8 +476,9 @@ def main() -> int:
           f"median of paired ratios {np.median(ratio):.3f}, ratio of p99 "
           f"{np.percentile(mod, 99) / np.percentile(conv, 99):.3f}   (target <= 1.10)")
     p99 = np.percentile(mod, 99)
-    print(f"default controller p99 = {p99:.1f} µs (target <= 150 µs on a quiet machine): "
-          f"{'OK' if p99 <= 150 else 'MISSED'}; {load_text()}")
+    print(f"default controller p99 = {p99:.1f} µs (target <= {P99_TARGET_US:g} µs on a quiet machine): "
+          f"{'OK' if p99 <= P99_TARGET_US else 'MISSED'}; {load_text()}")
+    print(startup_text())
 
     print("\nparts of the default controller's cycle [µs] (median, p99)")
     for name, med, p in breakdown(ctl, angle):

@@ -8,18 +8,26 @@ Prints, side by side:
   difference between the structured ZOH and expm over the sampled states;
 * offline simulation (``rtctrl simulate``; here :func:`rtctrl.compare.runner.run_controller`
   over :func:`rtctrl.assembly.simulate`: the daemon's loop on a simulated clock, sim drives,
-  nonlinear plant, true-position sink) at the 2 ms period, as a multiple of real time, for the
-  computed-torque placeholder and for the default controller, on the plant and on the reference
-  plant it replaced (``tests/plant_reference.py``), interleaved in one run.
+  nonlinear plant, true-position sink) at the 2 ms period, 7 s simulated, as a multiple of real
+  time (simulated / elapsed, and simulated / CPU time), for the computed-torque placeholder and
+  for the default controller, beside the targets (30x, 20x); with ``--baseline REV`` (default
+  7ee36cb, the revision before issue 12's simulation work; ``--baseline none`` skips it) the same
+  runs on REV's tree (``git archive``, benchmarks/baseline.py) in fresh interpreters
+  (benchmarks/sim_probe.py), alternating the trees round by round, with the ratio after/before
+  of the medians and the largest difference between the two trees' trajectories.
 BLAS is pinned to one thread (threadpoolctl), as in the real-time process.
 
-    python benchmarks/bench_model.py [--quick | --full]
+    python benchmarks/bench_model.py [--quick | --full] [--baseline REV|none] [--rounds N] [--simulation]
 """
 from __future__ import annotations
 
 import argparse
 import gc
+import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -27,15 +35,19 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))   # the reference plant
 
 from rtctrl import config  # noqa: E402
 from rtctrl.assembly import build_controller  # noqa: E402
 from rtctrl.compare.runner import run_controller  # noqa: E402
 from rtctrl.model import Robot  # noqa: E402
 from rtctrl.model.trajectory import Reference  # noqa: E402
-from plant_reference import ReferencePlant  # noqa: E402
-from sim_hw.plant import Plant as _FAST_PLANT  # noqa: E402
+
+import baseline  # noqa: E402  (benchmarks/baseline.py, beside this file)
+
+#: (label, controller.kind, target x real time) of the simulation figures
+SIM_KINDS = (("computed torque", "computed_torque", 30.0), ("default controller (mpc_ha_reference)",
+                                                            "mpc_ha_reference", 20.0))
+SIM_PROBE = Path(__file__).resolve().parent / "sim_probe.py"
 
 
 def _time(fn, args_list, repeat):
@@ -56,7 +68,14 @@ def main() -> int:
     g = ap.add_mutually_exclusive_group()
     g.add_argument("--quick", action="store_true", help="fewer samples (default)")
     g.add_argument("--full", action="store_true", help="more samples")
+    ap.add_argument("--baseline", default="7ee36cb",
+                    help="revision to compare the simulation with (default 7ee36cb; 'none' skips it)")
+    ap.add_argument("--rounds", type=int, default=None, help="simulation rounds (default 3, --full 5)")
+    ap.add_argument("--simulation", action="store_true", help="only the simulation figures")
     args = ap.parse_args()
+    if args.simulation:
+        simulation(args.rounds or (5 if args.full else 3), None if args.baseline == "none" else args.baseline)
+        return 0
     repeat = 100_000 if args.full else 20_000
 
     robot, ref = Robot(), Reference()
@@ -100,39 +119,84 @@ def main() -> int:
             gc.enable()
         print(f"structured ZOH vs expm: max relative difference {dev:.2e} over {len(states)} states on the S")
         print("target: model update p99 <= 100 us")
-        print()
-        print("offline simulation through the loop runner (simulated clock, sim drives), sine-S, Ts = 2 ms, "
-              "7 s simulated; new plant (fused stages, one sensor geometry per step) against the reference "
-              "plant it replaced (tests/plant_reference.py), runs interleaved; x real time = simulated / "
-              "elapsed (median), paired = median over the back-to-back pairs of new/old speed:")
-        print(f"  {'':52s} {'wall old':>9s} {'wall new':>9s} {'CPU old':>8s} {'CPU new':>8s} {'paired CPU':>10s}")
-        import sim_hw.plant as plant_module
-        rounds = 5 if args.full else 3
-        for label, overrides in [("computed torque, no disturbance", ["controller.kind=computed_torque",
-                                                                      "disturbance.enabled=false"]),
-                                 ("computed torque, disturbance", ["controller.kind=computed_torque"]),
-                                 ("default controller (mpc_ha_reference), disturbance", [])]:
-            cfg = config.load(None, overrides)
-            run_controller(cfg, duration=0.1)          # warm-up: imports, design cache, first calls
-            speed: dict[str, list[tuple[float, float]]] = {"old": [], "new": []}
-            for _ in range(rounds):
-                for which in ("old", "new"):
-                    # the assembly builds sim_hw.plant.Plant: the old path swaps the reference in
-                    plant_module.Plant = ReferencePlant if which == "old" else _FAST_PLANT
-                    try:
-                        controller = build_controller(cfg)
-                        wall0, cpu0 = time.perf_counter(), time.process_time()
-                        cycles = len(run_controller(cfg, controller=controller).records)
-                        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-                    finally:
-                        plant_module.Plant = _FAST_PLANT
-                    speed[which].append((cycles * cfg.loop.period / wall, cycles * cfg.loop.period / cpu))
-            old, new = np.array(speed["old"]), np.array(speed["new"])
-            print(f"  {label:52s} {np.median(old[:, 0]):8.1f}x {np.median(new[:, 0]):8.1f}x "
-                  f"{np.median(old[:, 1]):7.1f}x {np.median(new[:, 1]):7.1f}x {np.median(new[:, 1] / old[:, 1]):10.2f}")
-        print("target: >= 30x real time for computed torque, >= 20x for the default controller "
-              "(CPU-time figure: what the run costs when it is not waiting for a shared core)")
+    print()
+    simulation(args.rounds or (5 if args.full else 3), None if args.baseline == "none" else args.baseline)
     return 0
+
+
+def _probe(tree: Path, kind: str, out: Path) -> dict:
+    """One timed simulation of ``kind`` on ``tree`` in a fresh interpreter (benchmarks/sim_probe.py)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONSTARTUP", "PYTHONHOME")}
+    env.update(baseline.BLAS_ENV, PYTHONPATH=str(tree), PYTHONDONTWRITEBYTECODE="1")
+    subprocess.run([sys.executable, str(SIM_PROBE), "--kind", kind, "--out", str(out), "--root", str(tree)],
+                   env=env, cwd=str(tree), check=True, stdout=subprocess.DEVNULL)
+    with np.load(out) as d:
+        res = {"meta": json.loads(str(d["meta"])), "records": d["records"], "position": d["position"]}
+    out.unlink()
+    return res
+
+
+def _largest_difference(a: dict, b: dict) -> float:
+    """Largest absolute difference between two runs' true positions and numeric record fields
+    other than the timing ones (inf when the runs differ in length)."""
+    ra, rb = a["records"], b["records"]
+    if len(ra) != len(rb) or a["position"].shape != b["position"].shape:
+        return float("inf")
+    worst = float(np.max(np.abs(a["position"] - b["position"]), initial=0.0))
+    for name in ("theta", "y", "xhat", "r", "u_r", "u_a", "u", "sqrt_j", "command_age"):
+        worst = max(worst, float(np.max(np.abs(ra[name] - rb[name]), initial=0.0)))
+    return worst
+
+
+def simulation(rounds: int, rev: str | None) -> None:
+    """The simulation factor of both kinds (work tree, in this process) beside the targets, and with
+    ``rev`` the same runs on REV's tree and the work tree in fresh interpreters, alternating."""
+    print("offline simulation (rtctrl simulate: the daemon's loop on a simulated clock, sim drives, nonlinear "
+          "plant), sine-S, Ts = 2 ms, 7 s simulated; x real time = simulated / elapsed wall (CPU) time, median "
+          f"of {rounds} runs; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} CPUs")
+    print(f"  {'':40s} {'wall':>8s} {'CPU':>8s} {'target':>7s}")
+    with threadpool_limits(1):
+        for label, kind, target in SIM_KINDS:
+            cfg = config.load(None, [f"controller.kind={kind}"])
+            run_controller(cfg, duration=0.1)          # warm-up: imports, design cache, first calls
+            speed = []
+            for _ in range(rounds):
+                controller = build_controller(cfg)
+                wall0, cpu0 = time.perf_counter(), time.process_time()
+                cycles = len(run_controller(cfg, controller=controller).records)
+                wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+                speed.append((cycles * cfg.loop.period / wall, cycles * cfg.loop.period / cpu))
+            sp = np.array(speed)
+            print(f"  {label:40s} {np.median(sp[:, 0]):7.1f}x {np.median(sp[:, 1]):7.1f}x {target:6.0f}x")
+    if rev is None:
+        return
+    commit = baseline.resolve(baseline.REPO, rev)
+    print(f"\nbefore = {rev} ({commit[:12]}, git archive), after = work tree (uncommitted changes included); "
+          f"{rounds} rounds, a fresh interpreter per run, the trees alternating (before/after, after/before, ...), "
+          "BLAS 1 thread; ratio = after/before of the median speeds; paired = median of the per-round ratios")
+    print(f"  {'':40s} {'before CPU':>10s} {'after CPU':>10s} {'ratio':>6s} {'paired':>7s} {'wall ratio':>10s} "
+          f"{'max |diff|':>10s}")
+    with baseline.exported(baseline.REPO, commit) as old, tempfile.TemporaryDirectory(prefix="rtctrl-sim-") as tmp:
+        trees = {"before": old, "after": baseline.REPO}
+        for label, kind, _ in SIM_KINDS:
+            got: dict[str, list[dict]] = {"before": [], "after": []}
+            for r in range(rounds):
+                for which in (("before", "after") if r % 2 == 0 else ("after", "before")):
+                    got[which].append(_probe(trees[which], kind, Path(tmp) / f"{which}{r}.npz"))
+
+            def factor(run: dict, key: str) -> float:
+                return run["meta"]["cycles"] * run["meta"]["period"] / run["meta"][key]
+
+            cpu = {w: np.array([factor(x, "cpu") for x in got[w]]) for w in got}
+            wall = {w: np.array([factor(x, "wall") for x in got[w]]) for w in got}
+            diff = max(_largest_difference(b, a) for b, a in zip(got["before"], got["after"]))
+            print(f"  {label:40s} {np.median(cpu['before']):9.1f}x {np.median(cpu['after']):9.1f}x "
+                  f"{np.median(cpu['after']) / np.median(cpu['before']):6.2f} "
+                  f"{np.median(cpu['after'] / cpu['before']):7.2f} "
+                  f"{np.median(wall['after']) / np.median(wall['before']):10.2f} {diff:10.1e}")
+    print(f"  {baseline.loadavg()}")
+    print("target: >= 30x real time for computed torque, >= 20x for the default controller (the factor "
+          "rtctrl simulate prints: wall time); trajectories equal to the baseline's to 1e-12")
 
 
 if __name__ == "__main__":

@@ -50,7 +50,7 @@ disturbance:                    # w = [w_a (2); w_y (2)], unit stationary varian
                                 #   ar (AR(1) per channel; all alpha 0 = white), white, statespace (ss_A..ss_D),
                                 #   worst_case[:h2|hinf|ha] (worst case at level design.a of that closed loop, default ha)
   alpha: 0.0                    # 1, model ar: AR(1) coefficient in [0, 1) of every channel not set below; 0 = white noise
-  alpha_a: []                   # 1, model ar: AR(1) coefficients of the two acceleration channels (empty = alpha)
+  alpha_a: [0.9, 0.9]           # 1, model ar: AR(1) coefficients of the two acceleration channels (empty = alpha); 0.9 = a slowly varying force (19 ms)
   alpha_y: []                   # 1, model ar: AR(1) coefficients of the two measurement channels (empty = alpha)
   sigma_w: [1.0, 1.0, 1.0, 1.0] # 1, std of each channel (a_x, a_y, y_x, y_y) of the white model, in units of sigma_a / sigma_y
   ss_A: []                      # 1, model statespace: A (n x n, row-major), stable
@@ -66,7 +66,7 @@ disturbance:                    # w = [w_a (2); w_y (2)], unit stationary varian
 
 design:                         # offline H2 / H-inf / H_a designs (rtctrl design; cached, loaded by the daemon)
   operating_point: [0.0, 0.0, 0.0, 0.0]  # m, m, m/s, m/s: state x* = [px, py, vx, vy] the SDC model is frozen at (centre, at rest)
-  a: 0.5                        # nat/step, anisotropy level of the H_a designs (> 0); H2 is a = 0, H-inf a -> inf
+  a: auto                       # nat/step, anisotropy level of the H_a designs (>= 0; H2 is a = 0, H-inf a -> inf); auto = the disturbance's mean anisotropy (1.661 for the default)
   w_e: 1.0                      # 1, weight W_e on the position error in z = [W_e (p - r); W_u u]
   w_u: 0.01                     # m/(N m), weight W_u on the torques in z
   discretisation: zoh           # zoh | euler: discretisation of the frozen SDC model (sample period = loop.period)
@@ -85,15 +85,17 @@ design:                         # offline H2 / H-inf / H_a designs (rtctrl desig
   cache_dir: ~/.cache/rtctrl    # path, folder of design-<hash>.npz/.json (~ expanded; relative = to the working directory)
 
 controller:                     # online law (rtctrl.control); Q_* are square roots of the weights, J = ||Q (.)||^2
-  kind: mpc_ha_reference        # mpc_ha_reference (eqs. 31-41, proposed) | mpc_ha_attenuation (eq. 30) | mpc (23-29) | mpc_tuned (Fig. 4) | ha | h2 | hinf (u = K_x x + K_r r) | computed_torque
+  kind: mpc_ha_reference        # mpc_ha_reference (eqs. 31-41, proposed) | mpc_ha_attenuation (eq. 30) | mpc (23-29) | mpc_tuned (Fig. 4) | ha | h2 | hinf (u = K_x x + K_r r) | ha_output_feedback (eq. 8 on y - r + nominal torque) | computed_torque
   horizon: 20                   # samples, MPC prediction horizon N (preview N*Ts = 40 ms at 2 ms)
   q_yr: [1.0, 1.0]              # 1/m, diagonal of Q_yr on the tracking error (y - r) per step (x, y)
   q_u: [0.001, 0.001, 0.001, 0.001]   # 1/(N m), diagonal of Q_u per step (drives 1..4); sets the minimum-norm torque distribution
   q_du: [0.0002, 0.0002, 0.0002, 0.0002]  # 1/(N m), diagonal of Q_dU on (u - u_Ha) per step (mpc_ha_reference); 0 = conventional MPC
   ha_design: ha                 # ha | h2 | hinf: design whose K_x, K_r / output feedback (A_c..D_c) / filter the MPC kinds use
-  estimator: kalman             # kalman = steady-state Kalman (the a = 0 anisotropic estimator; white disturbance) | design = the filter (H, G) synthesised with that design
+  ha_law: reference             # reference | output_feedback: u_Ha inside mpc_ha_reference = the reference law K_x x + K_r r (eq. 3) or the H_a output-feedback controller (eq. 8) about the reference's nominal trajectory
+  reference_feedforward: static # static = K_r r (eq. 3) | preview = our extension, u* + K_x (x - x*) (nominal feed-forward, no lag) in the reference laws
+  estimator: auto               # auto = design at a > 0, kalman at a = 0 | kalman = steady-state Kalman (the a = 0 anisotropic estimator; white disturbance) | design = the filter (H, G) synthesised with that design
   estimator_form: absolute      # absolute (A(x_hat), B(x_hat)) | deviation (paper eq. 1/13: x_hat = x* + dx_hat, x* under u_r)
-  solver: cholesky              # cholesky (normal equations) | qr (paper eqs. 39-41, Householder QR) | reduced (exact 2-forces-per-step reduction; 5x faster at N = 40); same optimum
+  solver: riccati               # riccati (Riccati recursion, one compiled kernel; fastest) | cholesky (normal equations) | qr (paper eqs. 39-41, Householder QR) | reduced (exact 2-forces-per-step reduction); same optimum
   torque_limit: box             # box = box-constrained first move (exact, active set) falling back to saturate | saturate = uniform scaling (keeps the direction)
   limits: first_move            # moves the box binds: first_move = the applied move | horizon = all N moves (exact box QP by DAQP when the plan leaves the box)
   anytime: true                 # MPC kinds: apply the certified static law u = K_x x + K_r r when the solve would miss the write deadline (solver_status fallback)

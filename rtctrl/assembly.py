@@ -26,8 +26,8 @@ import numpy as np
 
 from drivers import open_drives as open_backend
 from drivers.base import DriveSet, DriveWiring
-from rtctrl.control.factory import Gains, gains_from_design, make_controller
-from rtctrl.control.settings import KINDS, ControllerConfig
+from rtctrl.control.factory import Gains, gains_from_design, make_controller, uses_output_feedback
+from rtctrl.control.settings import KINDS, ControllerConfig, estimator_for
 from rtctrl.loop.clock import SimulatedClock
 from rtctrl.loop.runner import CommandPlane, RunResult, StopRequest, run as run_loop
 from rtctrl.loop.sinks import ArraySink
@@ -68,7 +68,7 @@ class Assembly:
     """
 
     def __init__(self, cfg: Config, duration: float | None = None) -> None:
-        self.cfg = cfg
+        self.cfg = resolved(cfg)                        # design.a / controller.estimator: auto -> values
         self.period = float(cfg.loop.period)
         self.robot = Robot(cfg.robot)
         self.reference = Reference(cfg.trajectory)
@@ -165,6 +165,7 @@ def load_design(cfg: Config, progress: Callable[[str], None] | None = None, *, f
     Not RT (may solve SDPs)."""
     from rtctrl.aniso.robot_design import load_or_design, robot_plant
 
+    cfg = resolved(cfg)                                 # the cache keys on the resolved design.a
     plant = robot_plant(robot or Robot(cfg.robot), float(cfg.loop.period), cfg.design, cfg.disturbance)
     return load_or_design(cfg.design, plant, progress, force=force, needed=needed)
 
@@ -173,19 +174,39 @@ def design_needs(settings: ControllerConfig) -> frozenset[tuple[str, str]]:
     """The (kind, problem) designs the controller of ``settings`` reads (what
     :func:`rtctrl.control.factory.gains_from_design` picks): the reference law of its kind
     (``ha`` / ``h2`` / ``hinf``) or of ``ha_design`` (MPC kinds: K_x, K_r and the anytime
-    fallback), that design's filter when ``estimator = design`` (else the Kalman filter,
-    always computed), and its output feedback for ``mpc_ha_attenuation``. Empty for a
-    kind without a design."""
+    fallback), that design's filter when ``estimator`` is ``design`` or ``auto`` (else the Kalman
+    filter, always computed), and its output feedback for ``mpc_ha_attenuation``, ``ha_output_feedback``
+    and ``mpc_ha_reference`` with ``ha_law = output_feedback``. Empty for a kind without a design."""
     kind = KINDS[settings.kind]
     if not kind.design:
         return frozenset()
     law = settings.kind if kind.family == "reference_law" else settings.ha_design
     need = {(law, "reference")}
-    if settings.estimator == "design":
+    if settings.estimator != "kalman":                  # design, or auto not resolved yet (a > 0 or not)
         need.add((law, "filter"))
-    if kind.family == "attenuation":
+    if uses_output_feedback(settings):
         need.add((law, "output_feedback"))
     return frozenset(need)
+
+
+def resolved(cfg: Config) -> Config:
+    """``cfg`` with its ``auto`` values resolved (``cfg`` itself when it has none). Not RT.
+
+    ``design.a: auto`` -> the mean anisotropy of the disturbance model
+    (:func:`rtctrl.aniso.level.resolve_design`; 0.0 for white noise, the H2 member);
+    ``controller.estimator: auto`` -> ``design`` at a level a > 0, ``kalman`` at a = 0
+    (:func:`rtctrl.control.settings.estimator_for`). Every run resolves here, so the designs, the
+    design cache key and the controller see numbers; the configuration shown keeps ``auto``.
+    """
+    import dataclasses
+
+    from rtctrl.aniso.level import resolve_design
+
+    design = resolve_design(cfg.design, cfg.disturbance)
+    estimator = estimator_for(cfg.controller.estimator, design.level)
+    if design is cfg.design and estimator == cfg.controller.estimator:
+        return cfg
+    return dataclasses.replace(cfg, design=design, controller=dataclasses.replace(cfg.controller, estimator=estimator))
 
 
 #: Raw worst-case filters already computed in this process: (design key, kind, a) -> filter.
@@ -209,14 +230,15 @@ def disturbance_filter(cfg: Config, design: RobotDesigns | None = None) -> Shapi
     from rtctrl.aniso.synthesis import output_feedback_closed_loop
 
     kind = d.worst_case_kind
+    level = resolved(cfg).design.level                        # design.a: auto is refused (circular)
     dz = design
     if dz is None or kind not in dz.output_feedback:          # only the loop it needs
         dz = load_design(cfg, needed={(kind, "output_feedback")})
-    key = (dz.key, kind, float(cfg.design.a))
+    key = (dz.key, kind, level)
     if key not in _WORST_CASE:
         of = dz.output_feedback[kind]
         G, _ = worst_case_filter(output_feedback_closed_loop(dz.plant, of.A_c, of.B_c, of.C_c, of.D_c),
-                                 float(cfg.design.a))
+                                 level)
         _WORST_CASE[key] = ShapingFilter(*G.arrays())
     return shaping_filter(d, _WORST_CASE[key])
 

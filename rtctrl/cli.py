@@ -48,8 +48,8 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     for name, help_text in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.add_argument("--config", "-c", metavar="PATH|NAME", default=None,
-                       help="YAML configuration file, or the name of a shipped one (default, hil-virtual, "
-                            "hil-udp, socketcan: rtctrl config list); default: the built-in defaults")
+                       help="YAML configuration file, or the name of a shipped one (rtctrl config list); "
+                            "default: the built-in defaults")
         p.add_argument("--set", dest="overrides", metavar="KEY.PATH=VALUE", action="append",
                        default=[], help="override one configuration key (repeatable)")
         p.set_defaults(_command=name)

@@ -315,8 +315,13 @@ def _convert(tp: Any, value: Any, path: str, meta: Any) -> Any:
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         options = [a for a in typing.get_args(tp) if a is not type(None)]
-        if value is None:
+        if value is None and type(None) in typing.get_args(tp):
             return None
+        if str in options and len(options) > 1:
+            # a number or a word (design.a: auto): the word one of the choices, the number in range
+            if isinstance(value, str):
+                return _scalar(str, value, path, meta)
+            return _scalar(options[0], value, path, {**meta, "choices": None})
         return _convert(options[0], value, path, meta)
     if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return _build(tp, {} if value is None else value, path)

@@ -55,6 +55,7 @@ class Plant:
         counts = self.cfg.encoder_counts
         self._quantum = 2.0 * math.pi / counts if counts > 0 else 0.0
         self._theta, self._G = np.empty(4), np.empty((4, 2))   # sensor geometry of step _legs_k
+        self._integrate = self.true.integrator()               # compiled now (or loaded from the cache)
         self._legs_k = -1
         self.reset(np.zeros(2))
 
@@ -64,7 +65,8 @@ class Plant:
         p0 = np.asarray(p0, dtype=float)
         self.true.legs(p0)                                   # unreachable/singular -> error now
         vx, vy = (0.0, 0.0) if v0 is None else (float(v0[0]), float(v0[1]))
-        self._x = [float(p0[0]), float(p0[1]), vx, vy]
+        self._x = [float(p0[0]), float(p0[1]), vx, vy]       # the state as floats (the sensors' input)
+        self._xa = np.array(self._x)                         # and as the integrator's array
         self.k = 0
         self.applied_torque = np.zeros(4)
         self._rng = np.random.default_rng(self.seed)
@@ -97,56 +99,52 @@ class Plant:
     def step(self, u: np.ndarray) -> None:
         """Advance one period under the (saturated) torque u (4,) N m held constant.
 
-        Each RK4 stage is one fused :meth:`~rtctrl.model.dynamics.Dynamics.stage` (the first
-        also forms f_ext = M(p_k) sigma_a w_a, :meth:`external_force`); bitwise the arithmetic
-        of the plant it replaced (``tests/plant_reference.py``, tested), at about 0.8 of its CPU
-        time (benchmarks/bench_model.py).
+        The ``plant.substeps`` RK4 steps are one compiled call (:meth:`~rtctrl.model.dynamics.Dynamics.integrator`,
+        :func:`~rtctrl.model.dynamics.rk4_zoh`), the first stage also forming f_ext = M(p_k) sigma_a w_a
+        (:meth:`external_force`); bitwise the results of the plant it replaced
+        (``tests/plant_reference.py``: per stage ``terms`` + ``acceleration`` in Python; tested).
         """
         lim = self.u_limit
-        u0, u1, u2, u3 = ut = tuple(min(max(float(ui), -lim), lim) for ui in u)
-        self.applied_torque[:] = ut
-        px, py, vx, vy = self._x
-        sx, sy = self._accel_disturbance()
-        stage = self.true.stage
+        nlim = -lim
+        u0, u1, u2, u3 = np.asarray(u, dtype=float).tolist()      # Python floats, as float(u_i)
+        ut = self.applied_torque
+        ut[:] = (min(max(u0, nlim), lim), min(max(u1, nlim), lim), min(max(u2, nlim), lim),
+                 min(max(u3, nlim), lim))
+        sx, sy = self._w_a
         n = self.cfg.substeps
-        h = self.Ts / n
-        a1x, a1y, fx, fy = stage(px, py, vx, vy, u0, u1, u2, u3, 0.0, 0.0, sx, sy)
-        for i in range(n):
-            if i:
-                a1x, a1y = stage(px, py, vx, vy, u0, u1, u2, u3, fx, fy)[:2]
-            p2x, p2y, v2x, v2y = px + 0.5 * h * vx, py + 0.5 * h * vy, vx + 0.5 * h * a1x, vy + 0.5 * h * a1y
-            a2x, a2y = stage(p2x, p2y, v2x, v2y, u0, u1, u2, u3, fx, fy)[:2]
-            p3x, p3y, v3x, v3y = px + 0.5 * h * v2x, py + 0.5 * h * v2y, vx + 0.5 * h * a2x, vy + 0.5 * h * a2y
-            a3x, a3y = stage(p3x, p3y, v3x, v3y, u0, u1, u2, u3, fx, fy)[:2]
-            p4x, p4y, v4x, v4y = px + h * v3x, py + h * v3y, vx + h * a3x, vy + h * a3y
-            a4x, a4y = stage(p4x, p4y, v4x, v4y, u0, u1, u2, u3, fx, fy)[:2]
-            px += h / 6.0 * (vx + 2.0 * v2x + 2.0 * v3x + v4x)
-            py += h / 6.0 * (vy + 2.0 * v2y + 2.0 * v3y + v4y)
-            vx += h / 6.0 * (a1x + 2.0 * a2x + 2.0 * a3x + a4x)
-            vy += h / 6.0 * (a1y + 2.0 * a2y + 2.0 * a3y + a4y)
-        self._x = [px, py, vx, vy]
+        sensed = self._integrate(self._xa, ut, sx, sy, n, self.Ts / n, self._theta, self._G)
+        self._x = self._xa.tolist()
         self.k += 1
         self._draw_noise()
+        if sensed:                                             # the integrator formed the new step's geometry
+            self._legs_k = self.k
 
     def _accel_disturbance(self) -> tuple[float, float]:
         """sigma_a w_a(k) (m/s^2) of the current period ((0, 0) without a disturbance)."""
-        d = self.disturbance
-        if d is None:
-            return 0.0, 0.0
-        w = d.sample(self.k)
-        sa = d.cfg.sigma_a
-        return sa * float(w[0]), sa * float(w[1])
+        return self._w_a
 
     # ------------------------------------------------------------------ sensors
     def _draw_noise(self) -> None:
-        """Independent encoder noise of the current step (drawn every step, so reads are repeatable)."""
+        """Independent encoder noise of the current step (drawn every step, so reads are repeatable),
+        and the step's disturbance sample w(k), taken once for the step and every read in it:
+        sigma_a w_a (``_w_a``, m/s^2) and sigma_y w_y (``_w_y`` (2,) m, None without a disturbance)."""
         s = self.cfg.encoder_noise
         self._enc_noise = s * self._rng.standard_normal(4) if s > 0 else None
         self._legs_k = -1                                      # the sensor geometry is of the previous step
+        d = self.disturbance
+        if d is None:
+            self._w_a: tuple[float, float] = (0.0, 0.0)
+            self._w_y: np.ndarray | None = None
+        else:
+            w = d.sample(self.k)
+            sa = d.cfg.sigma_a
+            self._w_a = sa * float(w[0]), sa * float(w[1])
+            self._w_y = d.cfg.sigma_y * w[2:4]
 
     def _geometry(self) -> tuple[np.ndarray, np.ndarray]:
-        """(theta (4,), G (4, 2)) of the true robot at the current step: one scalar leg evaluation
-        per step, shared by every sensor read of that step (same values as ``ik`` / ``drive_jacobian``)."""
+        """(theta (4,), G (4, 2)) of the true robot at the current step: one leg evaluation per step,
+        shared by every sensor read of that step (same values as ``ik`` / ``drive_jacobian``): formed
+        by the integrator with the step (:meth:`step`), else (after :meth:`reset`) by ``sensors_into``."""
         if self._legs_k != self.k:
             self.true.sensors_into(self._x[0], self._x[1], self._theta, self._G)
             self._legs_k = self.k
@@ -155,16 +153,11 @@ class Plant:
     def encoder_angles(self) -> np.ndarray:
         """Measured drive angles theta (4,) rad at the current step (noise + quantisation)."""
         theta, G = self._geometry()
-        d = self.disturbance
-        if d is not None:
-            w = d.sample(self.k)
-            theta = theta + G @ (d.cfg.sigma_y * w[2:4])
-        else:
-            theta = theta.copy()
+        theta = theta.copy() if self._w_y is None else theta + G @ self._w_y
         if self._enc_noise is not None:
-            theta = theta + self._enc_noise
+            theta += self._enc_noise
         if self._quantum > 0.0:
-            theta = np.round(theta / self._quantum) * self._quantum
+            theta = np.rint(theta / self._quantum) * self._quantum    # np.round's own kernel, fewer calls
         return theta
 
     def drive_velocities(self) -> np.ndarray:

@@ -53,8 +53,16 @@ def make(cfg, gains: Gains, *, robot=None, reference=None):
                            u_max=cfg.robot.u_max)
 
 
+#: The default until 17 Dec 2026 (white disturbance, designs at a = 0.5, the Kalman filter), which the
+#: control tests' properties (white-noise criteria, stationary error covariances, lags) were derived
+#: for; the shipped default (coloured forces, design.a and estimator auto) is tested in
+#: test_design_auto.py, test_control_controllers.py (the real design) and the daemon tests.
+WHITE_KALMAN = ("disturbance.alpha_a=[]", "design.a=0.5", "controller.estimator=kalman")
+
+
 def config(**controller):
-    cfg = rtctrl.config.default()
+    """The control tests' configuration (:data:`WHITE_KALMAN`) with ``controller`` keys replaced."""
+    cfg = rtctrl.config.load(None, list(WHITE_KALMAN))
     return dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, **controller))
 
 

@@ -26,7 +26,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _cfg(tmp: Path, *more: str):
-    return rtctrl.config.load(REPO / "config" / "default.yaml", [f"design.cache_dir={tmp}", *more])
+    """The shipped default with ``more`` overrides, its ``auto`` values resolved (design.a = the
+    disturbance's mean anisotropy), as every run sees it."""
+    from rtctrl.assembly import resolved
+
+    return resolved(rtctrl.config.load(REPO / "config" / "default.yaml", [f"design.cache_dir={tmp}", *more]))
 
 
 def _plant(cfg):

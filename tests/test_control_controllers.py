@@ -36,7 +36,7 @@ def runs():
 def test_default_kind_is_the_papers_proposed_controller():
     assert rtctrl.config.default().controller.kind == "mpc_ha_reference"
     assert set(KINDS) == {"mpc_ha_reference", "mpc_ha_attenuation", "mpc", "mpc_tuned", "ha", "h2",
-                          "hinf", "computed_torque"}
+                          "hinf", "ha_output_feedback", "computed_torque"}
 
 
 @pytest.mark.parametrize("kind", ["mpc_ha_reference", "mpc_ha_attenuation", "mpc", "mpc_tuned"])
@@ -86,12 +86,12 @@ def test_mpc_tuned_uses_the_tuned_weights():
     assert np.abs(conv["u"] - recs["u"]).max() > 1e-4         # different weights, different torques
 
 
-def test_qr_cholesky_and_reduced_controllers_give_the_same_closed_loop():
+def test_qr_riccati_cholesky_and_reduced_controllers_give_the_same_closed_loop():
     out = {}
-    for solver in ("qr", "cholesky", "reduced"):
+    for solver in ("qr", "riccati", "cholesky", "reduced"):
         cfg = config(kind="mpc_ha_reference", solver=solver)
         out[solver] = simulate(cfg, classical_gains(cfg), 700)[0]
-    for solver in ("cholesky", "reduced"):
+    for solver in ("riccati", "cholesky", "reduced"):
         np.testing.assert_allclose(out[solver]["u"], out["qr"]["u"], rtol=0, atol=1e-9)
         np.testing.assert_allclose(out[solver]["sqrt_j"], out["qr"]["sqrt_j"], rtol=1e-7)
 

@@ -40,7 +40,7 @@ def stacked(pb: MpcProblem, A, B, x, R):
 
 
 @pytest.mark.parametrize("modified", [False, True])
-@pytest.mark.parametrize("solver", ["cholesky", "qr", "reduced"])
+@pytest.mark.parametrize("solver", ["riccati", "cholesky", "qr", "reduced"])
 def test_box_first_move_equals_bounded_least_squares(far_case, modified, solver):
     x, A, B, R, g = far_case
     pb = MpcProblem(C_POS, 4, N, (1.0, 1.0), (1e-3,) * 4, (1e-3,) * 4 if modified else None,
@@ -164,7 +164,7 @@ def clarabel_box(Afull, bfull, lb, ub):
 
 
 @pytest.mark.parametrize("modified", [False, True])
-@pytest.mark.parametrize("solver", ["cholesky", "qr", "reduced"])
+@pytest.mark.parametrize("solver", ["riccati", "cholesky", "qr", "reduced"])
 def test_horizon_box_equals_clarabel(far_case, modified, solver):
     x, A, B, R, g = far_case
     pb = MpcProblem(C_POS, 4, N, (1.0, 1.0), (1e-3,) * 4, (1e-3,) * 4 if modified else None,

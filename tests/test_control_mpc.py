@@ -72,7 +72,7 @@ def test_L_and_M_predict_the_reference_action_along_the_state_recursion():
     np.testing.assert_allclose(pr.L @ x + pr.M @ U, np.concatenate(kx), rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("solver", ["cholesky", "qr"])
+@pytest.mark.parametrize("solver", ["riccati", "cholesky", "qr"])
 def test_conventional_mpc_equals_closed_form_28(robot_case, solver):
     x, A, B, R, _ = robot_case
     pb = MpcProblem(C_POS, 4, N, QY, QU, solver=solver)
@@ -94,7 +94,7 @@ def test_conventional_mpc_equals_closed_form_28(robot_case, solver):
     np.testing.assert_allclose(U, Ur, rtol=1e-8, atol=1e-10 * np.abs(Ur).max())
 
 
-@pytest.mark.parametrize("fast", ["cholesky", "reduced"])
+@pytest.mark.parametrize("fast", ["riccati", "cholesky", "reduced"])
 @pytest.mark.parametrize("q_du", [None, QD, (1e-3, 2e-3, 0.0, 5e-4)])
 def test_qr_and_fast_solves_agree(robot_case, fast, q_du):
     x, A, B, R, g = robot_case
@@ -121,7 +121,7 @@ def test_structured_normal_equations_equal_dense_least_squares(n_h, modified):
     A, B, C, Kx, Kr, rng = random_case(4)
     x, R = rng.standard_normal(4), rng.standard_normal((n_h + 1, 2))
     q_yr, q_u, q_du = (1.0, 0.7), (0.1, 0.2, 0.05, 0.3), ((0.3, 0.1, 0.0, 0.2) if modified else None)
-    pb = MpcProblem(C, 4, n_h, q_yr, q_u, q_du, Kx, Kr, keep_hessian=True)
+    pb = MpcProblem(C, 4, n_h, q_yr, q_u, q_du, Kx, Kr, solver="cholesky", keep_hessian=True)
     pb.build(A, B)
     U, sj = pb.solve(x, R)
     H, g, bb = pb.qp_data()
@@ -133,6 +133,78 @@ def test_structured_normal_equations_equal_dense_least_squares(n_h, modified):
     ref = np.linalg.lstsq(Ad, bd, rcond=None)[0]
     assert np.abs(U - ref).max() <= 1e-9 * np.abs(ref).max()
     assert sj == pytest.approx(np.linalg.norm(Ad @ ref - bd), rel=1e-9)
+
+
+@pytest.mark.parametrize("n_h", [1, 2, 7, 20])
+@pytest.mark.parametrize("modified", [False, True])
+@pytest.mark.parametrize("dims", [(4, 4, 2), (6, 3, 2), (3, 5, 1)])
+def test_riccati_recursion_equals_dense_least_squares(n_h, modified, dims):
+    """The compiled Riccati kernel: U, sqrt(J*) and the first move's Hessian equal numpy lstsq on
+    the dense stacked problem (built by loops) and the inverse of its normal-equation Hessian, for
+    non-square B and C too; the condensed H, g of the same cycle (horizon box) still agree."""
+    n, m, p = dims
+    A, B, C, Kx, Kr, rng = random_case(11 + n_h, n, m, p)
+    x, R = rng.standard_normal(n), rng.standard_normal((n_h + 1, p))
+    q_yr = rng.uniform(0.5, 2.0, p)
+    q_u = rng.uniform(0.05, 0.3, m)
+    q_du = rng.uniform(0.0, 0.4, m) if modified else None
+    pb = MpcProblem(C, m, n_h, q_yr, q_u, q_du, Kx, Kr, solver="riccati", keep_hessian=True)
+    pb.build(A, B)
+    U, sj = pb.solve(x, R)
+    Ad, bd = dense_problem(A, B, C, n_h, q_yr, q_u, x, R, q_du, Kx, Kr)
+    ref = np.linalg.lstsq(Ad, bd, rcond=None)[0]
+    assert np.abs(ref).max() > 1e-2                               # a non-trivial optimum
+    assert np.abs(U - ref).max() <= 1e-9 * np.abs(ref).max()
+    assert sj == pytest.approx(np.linalg.norm(Ad @ ref - bd), rel=1e-9)
+    Hd = Ad.T @ Ad
+    W_inv = np.linalg.inv(np.linalg.inv(Hd)[:m, :m])              # Schur complement: later moves eliminated
+    S = pb.first_move_hessian()
+    assert np.abs(S - W_inv).max() <= 1e-9 * np.abs(W_inv).max()
+    H, g, bb = pb.qp_data()                                       # condensed, built on demand
+    np.testing.assert_allclose(H, Hd, rtol=0, atol=1e-12 * np.abs(Hd).max())
+    np.testing.assert_allclose(g, Ad.T @ bd, rtol=0, atol=1e-12 * np.abs(Ad.T @ bd).max())
+
+
+def test_riccati_kernel_cache_dir_and_start_up(monkeypatch, tmp_path):
+    """numba's cache (rtctrl.jit): NUMBA_CACHE_DIR wins, then systemd's CACHE_DIRECTORY, then
+    XDG_CACHE_HOME; making a riccati problem compiles or loads the kernel before any cycle and
+    records its cost."""
+    from rtctrl import jit
+
+    for var in ("NUMBA_CACHE_DIR", "CACHE_DIRECTORY", "XDG_CACHE_HOME"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert jit.cache_dir() == tmp_path / "xdg" / "rtctrl" / "numba"
+    monkeypatch.setenv("CACHE_DIRECTORY", str(tmp_path / "svc"))
+    assert jit.cache_dir() == tmp_path / "svc" / "numba"
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "nb"))
+    assert jit.cache_dir() == tmp_path / "nb"
+    MpcProblem(C_POS, 4, 3, QY, (0.1,) * 4)
+    st = jit.STARTUP["_riccati"]
+    assert st["import_s"] >= 0.0 and st["load_s"] > 0.0 and st["cache_dir"]
+
+
+def test_riccati_problem_compiles_at_construction_never_at_the_first_solve():
+    """Gains given Fortran-ordered (as a design's arrays may be) are copied C-contiguous: the first
+    solve inside a cycle finds the kernel specialised already (no hidden compile there)."""
+    from rtctrl.control import riccati
+
+    A, B, C, _, _, rng = random_case(3)
+    K_x, K_r = np.asfortranarray(rng.standard_normal((4, 4))), np.asfortranarray(rng.standard_normal((4, 2)))
+    pb = MpcProblem(C, 4, 6, QY, (0.1,) * 4, (0.01,) * 4, K_x, K_r, solver="riccati")
+    before = len(riccati.kernel().signatures)
+    pb.build(A, B)
+    pb.solve(rng.standard_normal(4), rng.standard_normal((7, 2)))
+    assert len(riccati.kernel().signatures) == before
+
+
+def test_riccati_names_a_singular_problem():
+    """q_u = 0 with an input that does not act on the outputs: H_uu singular -> ControlError."""
+    A, B, C, _, _, rng = random_case(2)
+    pb = MpcProblem(C, 4, 5, QY, (0.0,) * 4, solver="riccati")
+    pb.build(A, np.zeros_like(B))
+    with pytest.raises(ControlError, match="not positive definite"):
+        pb.solve(rng.standard_normal(4), np.zeros((6, 2)))
 
 
 def test_reduced_solver_falls_back_when_b_lacks_the_mechanical_structure():
@@ -148,7 +220,7 @@ def test_reduced_solver_falls_back_when_b_lacks_the_mechanical_structure():
     np.testing.assert_allclose(sols[0], sols[1], rtol=0, atol=1e-12 * np.abs(sols[1]).max())
 
 
-@pytest.mark.parametrize("solver", ["qr", "cholesky", "reduced"])
+@pytest.mark.parametrize("solver", ["qr", "riccati", "cholesky", "reduced"])
 @pytest.mark.parametrize("modified", [False, True])
 def test_sqrt_j_equals_cost_from_definition(robot_case, solver, modified):
     x, A, B, R, g = robot_case

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtctrl import config
+from rtctrl import assembly, config
 
 ROOT = Path(__file__).resolve().parents[1]
 # The timing limits are lifted where timing is not the subject: this shared VM stalls for tens of ms
@@ -229,7 +229,7 @@ def test_record_goes_through_the_sidecar_and_matches_the_live_statistics(tmp_pat
     assert rec.metadata["rtctrl.certificate"]["data"] == s["certificate"]
     design = rec.metadata["rtctrl.design"]                # gains + synthesis records of the design used
     assert np.shape(design["reference/ha"]["K_x"]) == (4, 4) and design["reference/ha"]["record"]["gamma"] > 0
-    assert design["a"] == config.default().design.a and len(design["key"]) > 8
+    assert design["a"] == assembly.resolved(config.default()).design.a and len(design["key"]) > 8
 
 
 def _catches(pid: int, sig: signal.Signals) -> bool:

@@ -15,7 +15,7 @@ def _lag_corr(w, lag):
 
 @pytest.mark.parametrize("alpha", [0.0, 0.9])
 def test_unit_variance_and_ar1_correlation(alpha):
-    cfg = DisturbanceConfig(alpha=alpha, gain=1.0)
+    cfg = DisturbanceConfig(alpha=alpha, alpha_a=(), gain=1.0)             # alpha on every channel
     w = DisturbanceGenerator(cfg, 0.002, seed=11).all(200_000)
     # std of the sample variance ~ sqrt(2 (1 + a^2) / (1 - a^2) / n): 0.003 (white), 0.01 (a = 0.9)
     assert np.allclose(w.var(axis=0), 1.0, atol=0.05)
@@ -28,7 +28,7 @@ def test_unit_variance_and_ar1_correlation(alpha):
 
 
 def test_recursion_against_direct_construction():
-    cfg = DisturbanceConfig(alpha=0.7, gain=1.0)
+    cfg = DisturbanceConfig(alpha=0.7, alpha_a=(), gain=1.0)
     n = 10_000                                           # several internal blocks
     w = DisturbanceGenerator(cfg, 0.002, seed=5).all(n)
     eps = np.random.default_rng(5).standard_normal((n, 4))
@@ -102,8 +102,9 @@ from rtctrl.errors import ConfigError  # noqa: E402
 from rtctrl.model.disturbance import (ShapingFilter, ar_coefficients, ar_mean_anisotropy,  # noqa: E402
                                       reference_power, shaping_filter)
 
-#: sha256 of DisturbanceGenerator(DisturbanceConfig(), 0.002).all(10_000).tobytes(), computed with the
-#: implementation before the disturbance models (commit 1d80d35): the default sequence is unchanged.
+#: sha256 of DisturbanceGenerator(DisturbanceConfig(alpha_a=()), 0.002).all(10_000).tobytes(), computed with the
+#: implementation before the disturbance models (commit 1d80d35), whose default was white (alpha 0 on
+#: every channel): the same configuration gives the same sequence.
 DEFAULT_SHA256 = "e1e31b59d9b32b2f3894001622c296a6a910601b607a07f3777c733d0e5ab286"
 
 #: A coupled 2-state statespace filter (row-major) for the tests: lightly damped, mixes the channels.
@@ -137,7 +138,7 @@ def _models():
     return [
         ("white", DisturbanceConfig(model="white", alpha=0.9)),                 # alpha not used
         ("white_sigma", DisturbanceConfig(model="white", sigma_w=(1.0, 2.0, 0.5, 1.0))),
-        ("ar_shared", DisturbanceConfig(alpha=0.9)),
+        ("ar_shared", DisturbanceConfig(alpha=0.9, alpha_a=())),
         ("ar_mixed", DisturbanceConfig(alpha_a=(0.95, 0.5), alpha_y=(0.0, -0.3), sigma_w=(1.0, 2.0, 0.5, 1.0))),
         ("statespace", DisturbanceConfig(model="statespace", **SS)),
     ]
@@ -146,7 +147,7 @@ def _models():
 def test_default_sequence_is_bit_identical_to_before():
     import hashlib
 
-    w = DisturbanceGenerator(DisturbanceConfig(), 0.002).all(10_000)
+    w = DisturbanceGenerator(DisturbanceConfig(alpha_a=()), 0.002).all(10_000)     # the white default of then
     assert hashlib.sha256(w.tobytes()).hexdigest() == DEFAULT_SHA256
 
 
@@ -256,7 +257,7 @@ def worst_case_setup():
     from rtctrl import assembly
     from rtctrl.aniso.synthesis import output_feedback_closed_loop
 
-    cfg = config.load(None, ["disturbance.model=worst_case:ha"])
+    cfg = config.load(None, ["disturbance.model=worst_case:ha", "design.a=0.5"])   # its level: a number
     design = assembly.load_design(cfg)
     of = design.output_feedback["ha"]
     F = output_feedback_closed_loop(design.plant, of.A_c, of.B_c, of.C_c, of.D_c)

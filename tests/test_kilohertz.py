@@ -45,7 +45,7 @@ def test_1ms_design_only_what_is_needed_then_the_hinf_output_feedback(tmp_path):
     cfg = _cfg(tmp_path)
     lines: list[str] = []
     need = design_needs(cfg.controller)
-    assert need == {("ha", "reference")}                      # the default kind with the Kalman filter
+    assert need == {("ha", "reference"), ("ha", "filter")}    # the default kind, its H_a filter (auto)
     d = load_design(cfg, lines.append, needed=need)
     assert d.covers() == need and d.Ts == 0.001
     assert not any("output_feedback" in ln for ln in lines)   # nothing else was solved
@@ -113,9 +113,9 @@ def test_daemon_runs_at_1ms_on_the_sim_backend(tmp_path):
     assert done.returncode == 0, done.stderr
     out = json.loads(summary.read_text())
     assert out["reason"] == "completed"
-    # only the default kind's design was solved and stored
+    # only the default kind's designs were solved and stored: its reference law and its H_a filter
     meta = json.loads(next(tmp_path.glob("design-*.json")).read_text())
-    assert {(r["kind"], r["problem"]) for r in meta["records"]} == {("ha", "reference")}
+    assert {(r["kind"], r["problem"]) for r in meta["records"]} == {("ha", "reference"), ("ha", "filter")}
     assert meta["Ts"] == 0.001
 
 

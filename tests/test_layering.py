@@ -50,7 +50,8 @@ ROOTS = ("rtctrl", "drivers", "sim_hw")
 LAYERS: dict[str, tuple[str, ...]] = {
     "vocabulary": ("rtctrl", "rtctrl.errors", "rtctrl.schema", "rtctrl.record", "rtctrl.command_rules",
                    "rtctrl.protocols", "rtctrl.lazy", "rtctrl.metrics", "rtctrl.budget",
-                   "rtctrl.notify"),                          # sd_notify: stdlib only
+                   "rtctrl.notify",                           # sd_notify: stdlib only
+                   "rtctrl.jit"),                             # numba kernels: imports numba only
     "model":      ("rtctrl.model.*",),
     "drivers":    ("drivers.*",),
     "sim_hw":     ("sim_hw.*",),

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rtctrl.record import CYCLE_DTYPE, SAFETY, SOLVER_STATUS, SafetyCode, new_records
-from rtctrl.loop.stats import DeadlineStats, deadline_stats
+from rtctrl.loop.stats import CHUNK, DeadlineStats, deadline_stats
 
 
 def _records(n: int = 5000, seed: int = 3) -> np.ndarray:
@@ -96,3 +96,81 @@ def test_empty_and_dtype():
     assert SOLVER_STATUS[0] == "none" and SAFETY[int(SafetyCode.COMMAND_AGE)] == "command_age"
     with pytest.raises(ValueError):
         DeadlineStats(bin_width=0.0)
+
+
+class _SequentialStats:
+    """The per-cycle accounting the batched :class:`DeadlineStats` replaced (one Python update per
+    cycle), as the independent reference of its counters, sums, maxima and histograms."""
+
+    def __init__(self, bin_width: float, nbins: int) -> None:
+        import math
+
+        from rtctrl.loop.stats import LOG_MIN, LOG_RATIO, _LOG_BINS
+
+        self.log = np.zeros((3, _LOG_BINS), dtype=np.int64)
+        self.counts = np.zeros(nbins, dtype=np.int64)
+        self.w, self.overflow = bin_width, 0
+        self.cycles = self.misses = self.skipped = self.run = self.max_run = self.fallbacks = 0
+        self.lat_sum = self.lat_max = self.comp_max = self.tot_max = self.age_max = 0.0
+
+        def log_bin(v: float) -> int:
+            return 0 if v <= LOG_MIN else min(int(math.log(v / LOG_MIN) / math.log(LOG_RATIO)), _LOG_BINS - 1)
+        self.log_bin = log_bin
+
+    def add(self, lat, comp, tot, missed, skipped, fallback, age) -> None:
+        self.cycles += 1
+        for row, v in enumerate((lat, comp, tot)):
+            self.log[row, self.log_bin(v)] += 1
+        self.fallbacks += bool(fallback)
+        self.age_max = max(self.age_max, age)
+        i = int(lat / self.w) if lat > 0.0 else 0
+        if i < len(self.counts):
+            self.counts[i] += 1
+        else:
+            self.overflow += 1
+        self.lat_sum += lat
+        self.lat_max, self.comp_max, self.tot_max = max(self.lat_max, lat), max(self.comp_max, comp), \
+            max(self.tot_max, tot)
+        self.skipped += skipped
+        self.misses += bool(missed)
+        self.run = self.run + 1 if missed else 0
+        self.max_run = max(self.max_run, self.run)
+
+
+@pytest.mark.parametrize("keep", [None, 0, 700, 5000])
+def test_batched_statistics_equal_cycle_by_cycle_accounting(keep):
+    """Noted cycle by cycle (the loop's add), accounted when the list is full and at the end, or in
+    bounded chunks at random cycles with a small list (full lists then account one chunk each), or
+    given as whole arrays: the counters, the exact sum in cycle order, the maxima, both histograms and the
+    longest run of misses (runs across batch boundaries) of the one-by-one accounting."""
+    recs = _records(n=3001, seed=11)
+    recs["missed"][250:262] = True                     # a run across the first batch boundary
+    recs["missed"][760:1030] = True                    # a run longer than a batch
+    recs["solver_status"] = np.where(np.random.default_rng(2).random(len(recs)) < 0.1, 5, 1)
+    recs["command_age"] = np.random.default_rng(4).exponential(1e-3, len(recs))
+    ref = _SequentialStats(10e-6, 500)
+    live, whole = DeadlineStats(keep=keep), DeadlineStats(keep=keep)
+    chunked = DeadlineStats(keep=keep, batch=100)
+    flush_at = np.random.default_rng(6).random(len(recs)) < 0.02          # the loop's idle-time chunks
+    for rec, now in zip(recs, flush_at):
+        args = (float(rec["lateness"]), float(rec["d_compute"]), float(rec["d_total"]), bool(rec["missed"]),
+                int(rec["skipped"]), int(rec["solver_status"]) == 5, float(rec["command_age"]))
+        ref.add(*args)
+        live.add(*args)
+        chunked.add(*args)
+        if now:
+            chunked.flush(CHUNK)
+        assert chunked.pending < 100
+    whole.add_records(recs[:1000])
+    whole.add_records(recs[1000:])
+    for s in (live.summary(), whole.summary(), chunked.summary()):
+        assert s["cycles"] == ref.cycles and s["misses"] == ref.misses and s["skipped"] == ref.skipped
+        assert s["max_consecutive_misses"] == ref.max_run == 270
+        assert s["fallbacks"] == ref.fallbacks > 0 and s["command_age_max"] == ref.age_max
+        assert s["lateness_mean"] == ref.lat_sum / ref.cycles                 # the same sum, bit for bit
+        assert (s["lateness_max"], s["compute_max"], s["total_max"]) == (ref.lat_max, ref.comp_max, ref.tot_max)
+        assert s["histogram"]["counts"] == ref.counts.tolist() and s["histogram"]["overflow"] == ref.overflow
+    np.testing.assert_array_equal(live._log, ref.log)
+    np.testing.assert_array_equal(whole._log, ref.log)
+    np.testing.assert_array_equal(chunked._log, ref.log)
+    assert live.summary() == whole.summary() == chunked.summary()

@@ -144,7 +144,7 @@ def test_init_copies_for_editing_and_refuses_to_overwrite(installed, tmp_path):
     assert {"default.yaml", "hil-virtual.yaml", "zenoh-acl.json5", "zenoh-users.txt"} <= set(copied)
     (dest / "default.yaml").write_text("# edited\n")
     again = _rtctrl(installed, tmp_path, "config", "init", str(dest))
-    assert again.returncode == 1 and f"{dest / 'default.yaml'} exists" in again.stderr
+    assert again.returncode == 1 and f"{dest / copied[0]} exists: not overwritten" in again.stderr   # the first
     assert (dest / "default.yaml").read_text() == "# edited\n"                 # nothing was copied
     # a configuration beside the copies names a zenoh file by its bare name: it resolves beside it
     (dest / "robot.yaml").write_text("telemetry:\n  zenoh_config: zenoh-acl.json5\n")
@@ -205,6 +205,6 @@ def test_config_list_names_every_shipped_file(capsys):
     assert main(["config", "list"]) == 0
     out = capsys.readouterr().out
     listed = [line.split()[0] for line in out.splitlines()[1:]]
-    assert listed[:4] == sorted(SHIPPED)                               # the names --config takes, first
-    assert set(listed[4:]) == {p.name for p in (ROOT / "config").iterdir() if p.suffix != ".yaml"}
+    assert listed[:len(SHIPPED)] == sorted(SHIPPED)                  # the names --config takes, first
+    assert set(listed[len(SHIPPED):]) == {p.name for p in (ROOT / "config").iterdir() if p.suffix != ".yaml"}
     assert "hil-virtual                 hardware-in-the-loop on a virtual CAN bus, in one process." in out

@@ -1,26 +1,40 @@
-"""The fast offline simulation path against the path it replaced (issue 12, item 4).
+"""The fast offline simulation path against the paths it replaced (issue 12, item 4).
 
-:class:`sim_hw.plant.Plant` integrates with fused model stages
-(:meth:`rtctrl.model.dynamics.Dynamics.stage`) and evaluates the sensor geometry once per
-step; :class:`plant_reference.ReferencePlant` (tests/plant_reference.py) is the previous implementation (``terms`` +
-``acceleration`` per RK4 stage, IK and drive Jacobian per sensor read), kept as the
-reference. The closed-loop runs through the daemon's loop (:func:`rtctrl.assembly.simulate`)
-on both must give the same trajectories to 1e-12 (they are bitwise equal by construction:
-same operations in the same order). No timing is asserted here (benchmarks/bench_model.py).
+:class:`sim_hw.plant.Plant` integrates each period with one compiled call
+(:func:`rtctrl.model.dynamics.rk4_zoh`: fused model stages) and evaluates the sensor geometry
+once per step; :class:`plant_reference.ReferencePlant` (tests/plant_reference.py) is the
+previous implementation (``terms`` + ``acceleration`` per RK4 stage in Python, IK and drive
+Jacobian per sensor read), kept as the reference. The closed-loop runs through the daemon's
+loop (:func:`rtctrl.assembly.simulate`) on both must give the same trajectories to 1e-12 (they
+are bitwise equal by construction: same operations in the same order). The whole run (loop,
+statistics, drives, plant) is also compared with the revision before the issue-12 simulation
+work (:data:`BASELINE`, its tree exported with ``git archive`` and run in a fresh interpreter).
+No timing is asserted here (benchmarks/bench_model.py).
 """
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
 import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from rtctrl import assembly, config
 from rtctrl.compare.runner import with_mismatch
+from rtctrl.errors import ModelError
 from rtctrl.model import Robot
-from plant_reference import ReferencePlant
+from rtctrl.model.dynamics import rk4_zoh, terms_kernel
+from plant_reference import ReferencePlant, python_terms
 from sim_hw.plant import Plant
+
+REPO = Path(__file__).resolve().parents[1]
+#: the revision before issue 12's simulation work (loop statistics, supervisor, sinks, compiled plant)
+BASELINE = "7ee36cb"
 
 #: record fields compared between the two runs
 FIELDS = ("theta", "y", "xhat", "r", "u_r", "u", "sqrt_j")
@@ -67,27 +81,138 @@ def test_closed_loop_equals_the_reference_plant(kind):
         np.testing.assert_allclose(fast[name], ref[name], rtol=0, atol=1e-12, err_msg=name)
 
 
-def test_stage_is_terms_then_acceleration_bitwise():
-    """The fused stage against the two calls it replaces, on random states and torques, with
-    and without Coulomb friction, force given directly and as M times an acceleration."""
+def test_integrator_is_the_python_rk4_of_terms_and_acceleration_bitwise():
+    """The compiled period (and the same function interpreted) against the reference plant's RK4
+    of ``terms`` + ``acceleration`` in Python, on random states, torques and disturbance
+    accelerations, with and without Coulomb friction, 1-3 substeps, near zero joint rates (the
+    Coulomb series branch) too: the same floats."""
     rng = np.random.default_rng(7)
     for f_c in (0.0, 0.02):
+        cfg = config.load(None, [f"robot.f_c={f_c}", "plant.coulomb_friction=0.0"])
+        robot = Robot(cfg.robot)
+        for substeps in (1, 2, 3):
+            plant_cfg = dataclasses.replace(cfg.plant, substeps=substeps)
+            fast = Plant(robot, plant_cfg, 0.002)
+            # with a disturbance: the reference plant then forms f_ext = M(p) (sx, sy) (set per trial)
+            ref = ReferencePlant(robot, plant_cfg, 0.002, assembly.disturbance_generator(cfg, 0.002))
+            step = fast.true.integrator()
+            legs = np.array(fast.true._legs)
+            c = np.array([getattr(fast.true, k) for k in ("l1", "l2", "i_a", "i_b", "h", "b")] +
+                         [fast.true.f_c / fast.true.eps_c, fast.true.eps_c, 1.0 if fast.true.f_c > 0 else 0.0,
+                          fast.true._ik_c0, fast.true._ik_c1, fast.true.params.sin_beta_min, fast.true.m_p,
+                          fast.true._ia_l2, fast.true._ib_l1])
+            for trial in range(100):
+                p = rng.uniform(-0.06, 0.06, 2)
+                v = rng.uniform(-0.5, 0.5, 2) if trial % 10 else np.array([1e-9, -1e-9])
+                u = rng.uniform(-1.0, 1.0, 4)
+                sx, sy = rng.normal(0.0, 0.1, 2) if trial % 3 else (0.0, 0.0)
+                ref.reset(p, v)
+                ref._w_a = (float(sx), float(sy))          # the period's sigma_a w_a
+                ref.step(u)
+                x = np.r_[p, v]
+                theta, G = np.empty(4), np.empty((4, 2))
+                assert step(x, np.clip(u, -fast.u_limit, fast.u_limit), float(sx), float(sy), substeps,
+                            0.002 / substeps, theta, G)
+                assert x.tolist() == ref.state.tolist(), (f_c, substeps, trial)
+                theta_ref, G_ref = np.empty(4), np.empty((4, 2))   # the sensors at the new state
+                fast.true.sensors_into(float(x[0]), float(x[1]), theta_ref, G_ref)
+                assert theta.tolist() == theta_ref.tolist() and G.tolist() == G_ref.tolist()
+                xi, theta_i, G_i = np.r_[p, v], np.empty(4), np.empty((4, 2))   # the kernel's source as Python
+                assert rk4_zoh(xi, np.clip(u, -fast.u_limit, fast.u_limit), float(sx), float(sy), substeps,
+                               0.002 / substeps, legs, c, np.zeros(2), theta_i, G_i) == 0
+                assert xi.tolist() == x.tolist() and theta_i.tolist() == theta.tolist() and G_i.tolist() == G.tolist()
+
+
+def test_terms_are_the_python_terms_bitwise():
+    """The compiled model terms (and the kernel interpreted) against the Python code they replaced,
+    on random states, with and without Coulomb friction, near zero joint rates too; the same error
+    for an unreachable pose."""
+    rng = np.random.default_rng(5)
+    for f_c in (0.0, 0.02):
         robot = Robot(dataclasses.replace(config.default().robot, f_c=f_c))
-        for _ in range(300):
-            px, py = rng.uniform(-0.09, 0.09, 2)
-            vx, vy = rng.uniform(-0.5, 0.5, 2)
-            u = rng.uniform(-1.0, 1.0, 4)
-            sx, sy = rng.normal(0.0, 0.1, 2)
-            t = robot.terms(px, py, vx, vy)
-            mxx, mxy, myy = t[:3]
-            fx, fy = mxx * sx + mxy * sy, mxy * sx + myy * sy
-            want = robot.acceleration(px, py, vx, vy, u, fx, fy, t)
-            got = robot.stage(float(px), float(py), float(vx), float(vy), *map(float, u), 0.0, 0.0,
-                              float(sx), float(sy))
-            assert got == (*want, fx, fy)
-            # near zero joint rates (the Coulomb series branch)
-            assert robot.stage(float(px), float(py), 1e-9, -1e-9, *map(float, u), 0.1, 0.2)[:2] == \
-                robot.acceleration(px, py, 1e-9, -1e-9, u, 0.1, 0.2)
+        for trial in range(300):
+            px, py = rng.uniform(-0.06, 0.06, 2)
+            vx, vy = rng.uniform(-0.5, 0.5, 2) if trial % 10 else (1e-9, -1e-9)
+            want = python_terms(robot, px, py, vx, vy)
+            assert robot.terms(px, py, vx, vy) == want
+            raw = terms_kernel(float(px), float(py), float(vx), float(vy), robot._kernel_legs, robot._kernel_c)
+            assert raw[0] == 0.0 and raw[1:8] == want[:7] and raw[8:] == want[7]
+        with pytest.raises(ModelError):
+            robot.terms(1.0, 0.0, 0.0, 0.0)
+
+
+def test_integrator_raises_where_a_stage_leaves_the_workspace():
+    """A period whose stages leave the reachable workspace raises the model's error and leaves
+    the state as it was."""
+    plant = assembly.build_plant(_cfg())
+    x = np.array([0.0, 0.0, 1000.0, 0.0])          # 2 m in one 2 ms period: far out of reach
+    before = x.copy()
+    with pytest.raises(ModelError):
+        plant.true.integrator()(x, np.zeros(4), 0.0, 0.0, 1, 0.002, np.empty(4), np.empty((4, 2)))
+    np.testing.assert_array_equal(x, before)
+
+
+#: the baseline's run, in a fresh interpreter on its tree: records, true positions, summary
+_BASELINE_RUN = """
+import json, sys
+import numpy as np
+sys.meta_path[:] = [f for f in sys.meta_path if not str(getattr(f, "__module__", "")).startswith("__editable__")]
+from rtctrl import assembly, config
+from rtctrl.compare.runner import with_mismatch
+overrides, out = json.loads(sys.argv[1]), sys.argv[2]
+cfg = with_mismatch(config.load(None, overrides))
+truth = []
+def hook(plant):
+    step = plant.step
+    def observed(u):
+        step(u)
+        truth.append(plant.state)
+    plant.step = observed
+    return plant
+res = assembly.simulate(cfg, plant_hook=hook)
+s = res.summary()
+np.savez(out, records=res.records, truth=np.array(truth), summary=json.dumps(
+    {k: s[k] for k in ("reason", "cycles", "last_cycle", "stats", "tracking_rms", "tracking_max", "stalls")}))
+"""
+
+
+def test_whole_run_equals_the_baseline_revision():
+    """The whole offline run of computed torque (whose controller issue 12 leaves alone), with
+    Coulomb friction, mass mismatch, the disturbance and encoder noise: every record field (loop
+    timing on the simulated clock included), the true trajectory and the run's statistics equal
+    those of :data:`BASELINE`'s tree to 1e-12 (in fact bitwise)."""
+    try:
+        commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--verify", f"{BASELINE}^{{commit}}"],
+                                check=True, capture_output=True, text=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip(f"revision {BASELINE} not in this checkout (a shallow clone)")
+    overrides = ["trajectory.t_start=0.1", "trajectory.duration=1.0", "trajectory.t_end=1.3", "loop.duration=0.8",
+                 "controller.kind=computed_torque", "plant.encoder_noise=1e-5", "plant.substeps=2",
+                 "disturbance.alpha_a=[]"]                     # the baseline's default disturbance (white)
+    with tempfile.TemporaryDirectory(prefix="rtctrl-baseline-") as tmp:
+        tree = Path(tmp) / "tree"
+        tree.mkdir()
+        archive = subprocess.run(["git", "-C", str(REPO), "archive", "--format=tar", commit], check=True,
+                                 capture_output=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(tree)], input=archive, check=True)
+        env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+        env.update(PYTHONPATH=str(tree), PYTHONDONTWRITEBYTECODE="1")
+        out = Path(tmp) / "baseline.npz"
+        subprocess.run([sys.executable, "-c", _BASELINE_RUN, json.dumps(overrides), str(out)], env=env, cwd=tmp,
+                       check=True, timeout=600)
+        with np.load(out) as d:
+            old, old_truth, old_summary = d["records"], d["truth"], json.loads(str(d["summary"]))
+    cfg = with_mismatch(config.load(None, overrides))
+    new, new_truth = _run(cfg, reference=False)
+    res = assembly.simulate(cfg)
+    assert len(new) == len(old) == assembly.run_cycles(cfg) and new_truth.shape == old_truth.shape
+    assert np.abs(new_truth[:, :2] - new_truth[0, :2]).max() > 1e-3          # the robot moved
+    np.testing.assert_allclose(new_truth, old_truth, rtol=0, atol=1e-12)
+    for name in old.dtype.names:
+        np.testing.assert_allclose(new[name].astype(float), old[name].astype(float), rtol=0, atol=1e-12,
+                                   err_msg=name)
+    summary = res.summary()
+    assert {k: summary[k] for k in old_summary} == old_summary
 
 
 def test_sensor_reads_match_the_model_and_repeat():
@@ -101,6 +226,9 @@ def test_sensor_reads_match_the_model_and_repeat():
         a = plant.encoder_angles()
         np.testing.assert_array_equal(a, plant.encoder_angles())
         w = plant.disturbance.sample(plant.k)
+        theta, G = plant._geometry()                 # the integrator's (after a step) as the model's
+        np.testing.assert_array_equal(theta, robot.ik(p))
+        np.testing.assert_array_equal(G, robot.drive_jacobian(p))
         noise = a - robot.ik(p) - robot.drive_jacobian(p) @ (plant.disturbance.cfg.sigma_y * w[2:4])
         assert 0 < np.abs(noise).max() < 1e-3                     # only the encoder noise is left
         np.testing.assert_array_equal(plant.drive_velocities(), robot.drive_jacobian(p) @ v)

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from rtctrl.aniso.settings import AUTO
 from rtctrl.errors import DesignError
 
 
@@ -23,8 +24,28 @@ class CacheError(DesignError):
     """A cache entry is missing, corrupted or does not match the expected key/contents."""
 
 
+def _unresolved(value: Any, path: str) -> str | None:
+    """The dotted path of the first ``auto`` value in ``value`` (a dict / list tree), or None."""
+    if value == AUTO:
+        return path
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, (list, tuple)) else ()
+    for k, v in items:
+        found = _unresolved(v, f"{path}.{k}" if path else str(k))
+        if found is not None:
+            return found
+    return None
+
+
 def digest(parts: dict[str, Any], arrays: dict[str, np.ndarray]) -> str:
-    """SHA-256 over a JSON-serialisable dict and the exact bytes (+ shapes) of named arrays."""
+    """SHA-256 over a JSON-serialisable dict and the exact bytes (+ shapes) of named arrays.
+
+    Refuses (:class:`CacheError` naming the path) a dict holding an unresolved ``auto`` (e.g.
+    ``design.a``): the entry depends on the value it resolves to, which the word does not name.
+    """
+    where = _unresolved(parts, "")
+    if where is not None:
+        raise CacheError(f"design cache key: {where} is {AUTO!r}, not resolved; resolve design.a first "
+                         "(rtctrl.assembly.resolved / rtctrl.aniso.level.resolve_design)")
     h = hashlib.sha256()
     h.update(json.dumps(parts, sort_keys=True, separators=(",", ":")).encode())
     for name in sorted(arrays):

@@ -341,7 +341,7 @@ def _design_all(d: DesignConfig, plant: GeneralizedPlant, progress: Progress,
     for kind, problem in ALL:
         if (kind, problem) not in want or (kind, problem) in done:
             continue
-        a = {"h2": 0.0, "hinf": math.inf, "ha": float(d.a)}[kind]
+        a = {"h2": 0.0, "hinf": math.inf, "ha": d.level}[kind]
         if problem == "reference":
             sf, rec = _solve("reference", kind, a, plant, d, Ts, progress)
             K_r = reference_gain(plant.A, plant.B_u, C_y, sf.K)
@@ -353,7 +353,7 @@ def _design_all(d: DesignConfig, plant: GeneralizedPlant, progress: Progress,
             fl, rec = _solve("filter", kind, a, plant_f, d, Ts, progress)
             flts[kind] = FilterDesign(fl.H, fl.G / wgt[:, None], rec)
     spent = time.perf_counter() - t0 + (have.design_time if have is not None else 0.0)
-    return RobotDesigns(Ts=Ts, x_op=np.asarray(d.operating_point, float), a=float(d.a), plant=plant,
+    return RobotDesigns(Ts=Ts, x_op=np.asarray(d.operating_point, float), a=d.level, plant=plant,
                         kalman=kf, reference=refs, output_feedback=ofs, filters=flts,
                         key=design_key(d, plant), design_time=spent, settings=_settings(d, Ts))
 

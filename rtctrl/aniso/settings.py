@@ -11,6 +11,9 @@ from dataclasses import dataclass
 from rtctrl.schema import setting
 from rtctrl.errors import ConfigError
 
+#: ``design.a: auto``: the level follows the disturbance (resolved by :func:`rtctrl.aniso.level.resolve_design`).
+AUTO = "auto"
+
 
 @dataclass(frozen=True)
 class DesignConfig:
@@ -19,9 +22,13 @@ class DesignConfig:
     operating_point: tuple[float, ...] = setting(
         (0.0, 0.0, 0.0, 0.0), unit="m, m, m/s, m/s",
         doc="state x* = [px, py, vx, vy] at which the SDC model is frozen (default: workspace centre, at rest)")
-    a: float = setting(0.5, unit="nat/step",
-                       doc="anisotropy level of the H_a designs (mean anisotropy per time step of the "
-                           "disturbance); H2 is a = 0 and H-inf a -> inf", gt=0)
+    a: float | str = setting(
+        AUTO, unit="nat/step", ge=0, choices=(AUTO,),
+        doc="anisotropy level of the H_a designs (mean anisotropy per time step of the disturbance); "
+            "a = 0 is H2 (the ha design is then the H2 one) and H-inf a -> inf; auto = the mean "
+            "anisotropy of the configured disturbance model (its normalised shaping filter; 0 for "
+            "white noise of equal channel variances), see docs/study.md; not with disturbance.model "
+            "worst_case, whose level is this key")
     w_e: float = setting(1.0, unit="1", doc="weight W_e on the position error in z = [W_e (p - r); W_u u]", gt=0)
     w_u: float = setting(1.0e-2, unit="m/(N m)", doc="weight W_u on the torques in z = [W_e (p - r); W_u u]",
                          gt=0)
@@ -52,6 +59,15 @@ class DesignConfig:
     cache_dir: str = setting("~/.cache/rtctrl", unit="path",
                              doc="folder of the design cache files design-<hash>.npz/.json (~ expanded; "
                                  "relative = to the working directory)")
+
+    @property
+    def level(self) -> float:
+        """The numeric anisotropy level ``a`` (nat/step); :class:`ConfigError` naming ``a`` while it
+        is still ``auto`` (resolve it first: :func:`rtctrl.aniso.level.resolve_design`)."""
+        if isinstance(self.a, str):
+            raise ConfigError("design.a", f"{self.a!r} is not resolved yet: the level follows the disturbance "
+                                   "(rtctrl.aniso.level.resolve_design, done by the composition root)")
+        return float(self.a)
 
     def validate(self) -> None:
         if len(self.operating_point) != 4:

@@ -31,11 +31,18 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     if args.duration is not None:
         cfg = with_value(cfg, "loop.duration", args.duration, "--duration")
-    # the plant's modules are imported before the timed run: a one-off start-up cost (scipy.signal
-    # alone takes 0.5-1.3 s), not the speed of the simulation; printed on its own line
+    # the plant's modules are imported, and the model's compiled kernels (the plant's integrator,
+    # the model terms) loaded from numba's cache or compiled, before the timed run: a one-off
+    # start-up cost (scipy.signal alone takes 0.5-1.3 s, a cold compile several s), not the speed
+    # of the simulation; printed on its own line
     t0 = time.perf_counter()
     import rtctrl.model.disturbance  # noqa: F401
     import sim_hw.plant  # noqa: F401
+    from rtctrl.model import Robot
+
+    robot = Robot(cfg.robot)
+    robot.integrator()
+    robot.terms(0.0, 0.0, 0.0, 0.0)
     startup = time.perf_counter() - t0
     out = run_controller(cfg)    # designs from the cache, or solved now
     Ts = cfg.loop.period
@@ -45,7 +52,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     print("\n".join(format_table(out.metrics)))
     print("  (true tracking error p - r of the plant's tool position; torques in N m)")
     print(f"  wall time {out.wall:.2f} s = {cycles * Ts / out.wall:.1f}x real time "
-          f"(before it, {startup:.2f} s importing the plant's modules)")
+          f"(before it, {startup:.2f} s importing the plant's modules and loading the compiled kernels)")
     if out.reason == "safety":
         print(f"  safety stop: {out.safety_text}")
         return 3

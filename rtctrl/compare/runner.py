@@ -318,6 +318,8 @@ def write_outputs(out_dir: Path, cfg: Config, runs: Sequence[RunOutput], *,
                           "wall_s": round(r.wall, 3)} for r in runs},
         "controller": dataclasses.asdict(cfg.controller),
         "design": dataclasses.asdict(cfg.design),
+        "resolved": {"design.a": assembly.resolved(cfg).design.a,            # what `auto` became
+                     "controller.estimator": assembly.resolved(cfg).controller.estimator},
         "plant": dataclasses.asdict(cfg.plant),
         "disturbance": dataclasses.asdict(cfg.disturbance),
         "trajectory": dataclasses.asdict(cfg.trajectory),

@@ -53,6 +53,21 @@ def powers_into(P: np.ndarray, A: np.ndarray) -> None:
         s = hi
 
 
+def problem_shape(C: ArrayLike, N: int, q_du: ArrayLike | None, K_x: np.ndarray | None,
+                  K_r: np.ndarray | None) -> tuple[np.ndarray, int, int, bool]:
+    """The checks every solve of :class:`~rtctrl.control.mpc.MpcProblem` shares: C as float (p, n),
+    p, n, and whether it is the modified MPC (``q_du`` given); :class:`ControlError` for a horizon
+    N < 1 or a modified MPC without the reference law gains. Not RT (construction)."""
+    C = np.asarray(C, dtype=float)
+    p, n = C.shape
+    if N < 1:
+        raise ControlError(f"horizon N must be >= 1, got {N}")
+    modified = q_du is not None
+    if modified and (K_x is None or K_r is None):
+        raise ControlError("modified MPC needs the reference law gains K_x and K_r")
+    return C, p, n, modified
+
+
 class CondensedProblem:
     """H, g of J(U) = UᵀHU − 2gᵀU + bᵀb and their Cholesky solve (module docstring).
 
@@ -65,13 +80,7 @@ class CondensedProblem:
     def __init__(self, C: np.ndarray, m: int, N: int, q_yr: ArrayLike, q_u: ArrayLike,
                  q_du: ArrayLike | None = None, K_x: np.ndarray | None = None,
                  K_r: np.ndarray | None = None, keep_hessian: bool = False) -> None:
-        C = np.asarray(C, dtype=float)
-        p, n = C.shape
-        if N < 1:
-            raise ControlError(f"horizon N must be >= 1, got {N}")
-        modified = q_du is not None
-        if modified and (K_x is None or K_r is None):
-            raise ControlError("modified MPC needs the reference law gains K_x and K_r")
+        C, p, n, modified = problem_shape(C, N, q_du, K_x, K_r)
         qy = np.asarray(q_yr, dtype=float)
         qu = np.asarray(q_u, dtype=float)
         md = m if modified else 0

@@ -10,7 +10,8 @@ Every controller runs the same cycle (:meth:`EstimatingController.update`)::
     estimator.predict(A_k, B_k, u_k, u_r,k)            x̂_{k+1|k}
 
 and writes y, xhat (= x̂_{k|k}), r (= r_k), u_r, u_a, u, solver_status, sqrt_j into the
-cycle record. :meth:`update` is RT-safe (preallocated arrays, numpy/LAPACK only). Whether
+cycle record. :meth:`update` is RT-safe (preallocated arrays; numpy/LAPACK and the MPC's compiled
+Riccati kernel, compiled or loaded when the controller is made, before its first cycle). Whether
 the estimate stays plausible is judged by the loop's supervisor from the record (y, xhat).
 """
 from __future__ import annotations
@@ -189,7 +190,8 @@ class AnytimeSolve:
         first move is ``first`` (m,) (the limited one), the later ones clipped to ±u_max. RT-safe."""
         if self.fallback is None:
             return
-        np.clip(U, -u_max, u_max, out=self._U)
+        np.minimum(U, u_max, out=self._U)                    # = np.clip, without its Python wrapper
+        np.maximum(self._U, -u_max, out=self._U)
         self._U[:self.m] = first
         np.copyto(self._A, A)
         np.copyto(self._B, B)

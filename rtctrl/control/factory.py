@@ -19,7 +19,7 @@ from rtctrl.control.controllers import (C_POS, MpcAttenuationController, MpcCont
 from rtctrl.control.estimator import Estimator
 from rtctrl.control.ha_laws import AttenuationController, ReferenceLaw
 from rtctrl.control.mpc import MpcProblem
-from rtctrl.control.settings import KINDS, ControllerConfig
+from rtctrl.control.settings import KINDS, ControllerConfig, estimator_for
 from rtctrl.control.torque_limits import TorqueLimiter
 from rtctrl.errors import ConfigError, ControlError
 
@@ -100,7 +100,8 @@ def classical_gains(gp: GeneralizedPlant, with_attenuation: bool = False) -> Gai
 
 
 def gains_from_design(settings: ControllerConfig, design: RobotDesigns) -> Gains:
-    """Pick the gains of ``settings`` (kind, ha_design, estimator) out of a robot design.
+    """Pick the gains of ``settings`` (kind, ha_design, estimator; ``auto`` at the level ``design.a``,
+    :func:`rtctrl.control.settings.estimator_for`) out of a robot design.
 
     Reads ``design.reference[kind]`` (K_x, K_r), ``design.output_feedback[kind]``
     (A_c, B_c, C_c, D_c), ``design.filters[kind]`` / ``design.kalman`` (H, G) and
@@ -110,14 +111,24 @@ def gains_from_design(settings: ControllerConfig, design: RobotDesigns) -> Gains
     family = _kind(cc.kind).family
     law_kind = cc.kind if family == "reference_law" else cc.ha_design
     ref = _pick(design, "reference", law_kind)
-    flt = design.kalman if cc.estimator == "kalman" else _pick(design, "filters", law_kind)
+    # estimator auto: the design's filter at a level a > 0, the Kalman filter (its a = 0 member) at a = 0
+    est = estimator_for(cc.estimator, design.a) if cc.estimator == "auto" else cc.estimator
+    flt = design.kalman if est == "kalman" else _pick(design, "filters", law_kind)
     att = None
-    if family == "attenuation":
+    if uses_output_feedback(cc):
         of = _pick(design, "output_feedback", law_kind)
         att = (of.A_c, of.B_c, of.C_c, of.D_c)
     A = np.asarray(design.plant.A, dtype=float)
     return Gains(K_x=np.asarray(ref.K_x, float), K_r=np.asarray(ref.K_r, float),
                  H=np.asarray(flt.H, float), G=filtered_state_gain(flt.H, flt.G, A), attenuation=att)
+
+
+def uses_output_feedback(settings: ControllerConfig) -> bool:
+    """Whether the controller of ``settings`` runs the design's output-feedback controller (8):
+    ``mpc_ha_attenuation``, ``ha_output_feedback``, ``mpc_ha_reference`` with ``ha_law = output_feedback``."""
+    family = _kind(settings.kind).family
+    return family in ("attenuation", "output_feedback") or (
+        settings.kind == "mpc_ha_reference" and settings.ha_law == "output_feedback")
 
 
 def _pick(design: Any, table: str, kind: str) -> Any:
@@ -160,6 +171,12 @@ def _computed_torque(cc: ControllerConfig, gains: Gains | None, robot: Robot, re
 
 def _reference_law(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
                    Ts: float, u_max: float) -> Controller:
+    if cc.reference_feedforward == "preview":
+        from rtctrl.control.ha_laws import NominalTrajectory
+        from rtctrl.control.output_feedback_laws import PreviewReferenceController
+
+        return PreviewReferenceController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max,
+                                          gains.K_x, NominalTrajectory(robot, reference, Ts))
     return ReferenceLawController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max,
                                   ReferenceLaw(gains.K_x, gains.K_r))
 
@@ -172,6 +189,8 @@ def _mpc(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
          Ts: float, u_max: float) -> Controller:
     limiter = _limiter(cc, u_max)
     keep = cc.limits == "horizon"
+    if cc.kind == "mpc_ha_reference" and (cc.ha_law == "output_feedback" or cc.reference_feedforward == "preview"):
+        return _mpc_nominal_law(cc, gains, robot, reference, Ts, u_max, limiter)
     if cc.kind == "mpc_ha_reference":
         pb = MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, cc.q_du, gains.K_x, gains.K_r, solver=cc.solver,
                         keep_hessian=keep)
@@ -184,12 +203,44 @@ def _mpc(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
 
 def _attenuation(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
                  Ts: float, u_max: float) -> Controller:
-    if gains.attenuation is None:
-        raise ControlError("mpc_ha_attenuation needs the output-feedback controller (A_c, B_c, C_c, D_c)")
+    att = _attenuation_law(cc, gains)
     limiter = _limiter(cc, u_max)
     pb = MpcProblem(C_POS, 4, cc.horizon, cc.q_yr, cc.q_u, solver=cc.solver, keep_hessian=cc.limits == "horizon")
     return MpcAttenuationController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max, pb, limiter,
-                                    AttenuationController(*gains.attenuation), fallback=_fallback(cc, gains))
+                                    att, fallback=_fallback(cc, gains))
+
+
+def _attenuation_law(cc: ControllerConfig, gains: Gains) -> AttenuationController:
+    if gains.attenuation is None:
+        raise ControlError(f"controller.kind {cc.kind!r} needs the output-feedback controller (A_c, B_c, C_c, D_c)"
+                           + (" (controller.ha_law = output_feedback)" if cc.kind == "mpc_ha_reference" else ""))
+    return AttenuationController(*gains.attenuation)
+
+
+def _output_feedback(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
+                     Ts: float, u_max: float) -> Controller:
+    from rtctrl.control.ha_laws import NominalTrajectory
+    from rtctrl.control.output_feedback_laws import HaOutputFeedbackController
+
+    return HaOutputFeedbackController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max,
+                                      _attenuation_law(cc, gains), NominalTrajectory(robot, reference, Ts))
+
+
+def _mpc_nominal_law(cc: ControllerConfig, gains: Gains, robot: Robot, reference: Reference,
+                     Ts: float, u_max: float, limiter: TorqueLimiter) -> Controller:
+    """mpc_ha_reference with u_Ha = the output-feedback law (ha_law) or the preview reference law."""
+    from rtctrl.control.ha_laws import NominalTrajectory
+    from rtctrl.control.output_feedback_laws import HorizonLaw, MpcNominalLawController
+
+    att = _attenuation_law(cc, gains) if cc.ha_law == "output_feedback" else None
+    if att is not None:
+        hl = HorizonLaw(C_POS, 4, 4, cc.horizon, output_feedback=(att.A_c, att.B_c, att.C_c, att.D_c))
+    else:
+        hl = HorizonLaw(C_POS, 4, 4, cc.horizon, K_x=gains.K_x)
+    pb = hl.problem(cc.q_yr, cc.q_u, cc.q_du, cc.solver,
+                    keep_hessian=cc.limits == "horizon")
+    return MpcNominalLawController(cc.kind, robot, reference, Ts, _estimator(cc, gains), u_max, hl, pb, limiter,
+                                   NominalTrajectory(robot, reference, Ts), att, cc.anytime)
 
 
 def _fallback(cc: ControllerConfig, gains: Gains) -> ReferenceLaw | None:
@@ -203,4 +254,5 @@ _BUILDERS: dict[str, Callable[..., Controller]] = {
     "reference_law": _reference_law,
     "mpc": _mpc,
     "attenuation": _attenuation,
+    "output_feedback": _output_feedback,
 }

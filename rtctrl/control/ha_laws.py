@@ -1,8 +1,11 @@
-"""The H_a laws of the paper: the reference law (eq. 3) and the attenuation controller (eq. 8).
+"""The H_a laws of the paper: the reference law (eq. 3), the attenuation controller (eq. 8)
+and the reference's nominal trajectory (x*, u*) about which the output-feedback and preview laws act.
 
 Gains come from the offline designs (:mod:`rtctrl.aniso`); nothing here solves anything.
 """
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 
@@ -53,3 +56,60 @@ class AttenuationController:
         np.matmul(self.A_c, self.xi, out=self._t)
         self._t += self.B_c @ dy
         self.xi[:] = self._t
+
+
+class NominalTrajectory:
+    """The reference's nominal state and input of the model (the x*, u* of paper eqs. 1 and 7).
+
+    For the tool reference r(t) with velocity ṙ(t) and the state x = [p; v] (p = C x, v the
+    velocity rows), per sample k (t = k Ts)::
+
+        x*_k = [r_k; ṙ_k]
+        u*_k = B_v⁺ (ṙ_{k+1} − [A x*_k]_v),     (A, B) = the ZOH model at x*_k, B_v = its velocity rows
+
+    i.e. the minimum-norm torque whose ZOH step reproduces the reference velocity exactly;
+    the position rows then match to the defect d_k = r_{k+1} − [A x*_k + B u*_k]_p = O(Ts³ r⃛)
+    (the ZOH of the exact SDC form; :meth:`defect`). The deviation δx = x − x* then obeys the
+    deviation system (7), δx⁺ = A δx + B (u − u*) + B_w w − d, so any law acting on δx or
+    δy = y − C x* tracks r with the loop its design certifies and no reference lag. Before
+    the motion and after it x* is at rest and u* = 0 (no gravity: every rest point is an
+    equilibrium). Shapes: X (K+1, n), U (K, m). :meth:`tabulate` is not RT; :meth:`index`
+    and the tables are read RT-safely.
+    """
+
+    def __init__(self, robot: Any, reference: Any, Ts: float, p: int = 2) -> None:
+        self.robot = robot
+        self.reference = reference
+        self.Ts = float(Ts)
+        self.p = int(p)
+        self.X = np.zeros((0, 2 * self.p))
+        self.U = np.zeros((0, 4))
+        self.D = np.zeros((0, self.p))
+
+    def tabulate(self, n: int) -> None:
+        """x*_0..x*_n, u*_0..u*_{n-1} and the defects (skipped when already that long). Not RT."""
+        if self.U.shape[0] >= n:
+            return
+        p = self.p
+        X = np.zeros((n + 1, 2 * p))
+        for k in range(n + 1):
+            pos, vel, _ = self.reference.sample(k * self.Ts)
+            X[k, :p], X[k, p:] = pos, vel
+        A, B = np.zeros((2 * p, 2 * p)), np.zeros((2 * p, 4))
+        U, D = np.zeros((n, 4)), np.zeros((n, p))
+        moving = np.flatnonzero(np.any(X[:-1, p:] != 0.0, axis=1) | np.any(X[1:, p:] != 0.0, axis=1))
+        for j in moving.tolist():                             # at rest: x* an equilibrium, u* = 0
+            self.robot.sdc_discrete_into(X[j], self.Ts, A, B)
+            ax = A @ X[j]
+            Bv = B[p:]
+            U[j] = Bv.T @ np.linalg.solve(Bv @ Bv.T, X[j + 1, p:] - ax[p:])   # minimum norm
+            D[j] = X[j + 1, :p] - ax[:p] - B[:p] @ U[j]
+        self.X, self.U, self.D = X, U, D
+
+    def index(self, k: int) -> int:
+        """Table row of sample k: clamped to the table (the reference holds still beyond it). RT-safe."""
+        return min(max(k, 0), self.U.shape[0] - 1)
+
+    def defect(self) -> float:
+        """max_k |d_k| (m): how far the nominal is from an exact model trajectory."""
+        return float(np.abs(self.D).max()) if self.D.size else 0.0

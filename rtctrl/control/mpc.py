@@ -26,13 +26,18 @@ is conventional MPC (eqs. 23, 28). J = ||𝒜 U − b||² with (eqs. 38-40)::
 
     𝒜 = [Q_YR G; Q_ΔU (I − M); Q_U],   b = [Q_YR (R_{k+1} − F x̂); Q_ΔU (K_R R_k + L x̂); 0]
 
-Three exact solves of min J (``controller.solver``; the same U to ~1e-14, tests ask 1e-9):
+Four exact solves of min J (``controller.solver``; the same U to ~1e-14, tests ask 1e-9):
+
+* ``riccati`` (default, :class:`~rtctrl.control.riccati.RiccatiProblem`): dynamic programming
+  over the horizon (backward Riccati recursion, forward pass), O(N) in one compiled kernel;
+  the first move's Hessian is its first-step H_uu. The horizon-wide box (``qp_data``) forms
+  the condensed H, g of the same cycle on demand.
 
 * ``qr`` (paper eq. 41, :class:`StackedLeastSquares`): Householder QR of the augmented
   [𝒜 | b] (LAPACK dgeqrf) gives [R_1 c_1; 0 c_z]: U = R_1⁻¹ c_1 and sqrt(J) = |c_z|, the loss
   of the paper's diagram. 𝒜 has 4N extra rows for the Q_ΔU term; kept as the paper's route
   and the independent reference.
-* ``cholesky`` (default, :class:`~rtctrl.control.condensed.CondensedProblem`): the normal
+* ``cholesky`` (:class:`~rtctrl.control.condensed.CondensedProblem`): the normal
   equations 𝒜ᵀ𝒜 U = 𝒜ᵀb formed without 𝒜. G and M are block Toeplitz in the same impulse
   response A^l B, so H = 𝒜ᵀ𝒜 is a prefix sum along the block diagonals of the Gram matrix of
   one (ρ, Nm) matrix of per-step output blocks, ρ = p + m (+ m with Q_ΔU): the Q_ΔU term adds
@@ -67,10 +72,11 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import lapack
 
-from rtctrl.control.condensed import CondensedProblem, powers_into
+from rtctrl.control.condensed import CondensedProblem, powers_into, problem_shape
+from rtctrl.control.riccati import RiccatiProblem
 from rtctrl.errors import ControlError
 
-SOLVERS = ("cholesky", "qr", "reduced")
+SOLVERS = ("riccati", "cholesky", "qr", "reduced")
 
 
 def _toeplitz_index(N: int, rows: int, cols: int, shift: int, zero: int, diag: int | None = None) -> np.ndarray:
@@ -362,7 +368,8 @@ class MpcProblem:
 
     ``q_yr`` (p,), ``q_u`` (m,), ``q_du`` (m,) or None: diagonals of the square-root weights.
     ``K_x`` (m,n), ``K_r`` (m,p): the H_a reference law (required when ``q_du`` is given).
-    ``solver``: "cholesky" (:class:`~rtctrl.control.condensed.CondensedProblem`), "qr"
+    ``solver``: "riccati" (:class:`~rtctrl.control.riccati.RiccatiProblem`), "cholesky"
+    (:class:`~rtctrl.control.condensed.CondensedProblem`), "qr"
     (:class:`StackedLeastSquares`) or "reduced" (:class:`ForceSpaceSolver`, falling back to
     cholesky). ``keep_hessian``: :meth:`qp_data` is used (the horizon-wide torque box).
     :meth:`build` then :meth:`solve` each cycle; both RT-safe (preallocated arrays; LAPACK
@@ -373,16 +380,11 @@ class MpcProblem:
     def __init__(self, C: np.ndarray, n_u: int, N: int, q_yr: Sequence[float], q_u: Sequence[float],
                  q_du: Sequence[float] | None = None,
                  K_x: np.ndarray | None = None, K_r: np.ndarray | None = None,
-                 solver: str = "cholesky", keep_hessian: bool = False) -> None:
+                 solver: str = "riccati", keep_hessian: bool = False) -> None:
         if solver not in SOLVERS:
             raise ControlError(f"unknown MPC solver {solver!r} (known: {', '.join(SOLVERS)})")
-        modified = q_du is not None
-        if modified and (K_x is None or K_r is None):
-            raise ControlError("modified MPC needs the reference law gains K_x and K_r")
-        if N < 1:
-            raise ControlError(f"horizon N must be >= 1, got {N}")
-        self.C = np.array(C, dtype=float)
-        p, n = self.C.shape
+        C, p, n, modified = problem_shape(C, N, q_du, K_x, K_r)
+        self.C = np.array(C)                                  # a copy: the caller's C may change
         m = n_u
         self.n, self.m, self.p, self.N, self.nu = n, m, p, N, N * m
         self.solver = solver
@@ -398,6 +400,8 @@ class MpcProblem:
                     if solver == "qr" else None)
         self._red = (ForceSpaceSolver(self.C, m, N, self.q_yr, self.q_u, qd, self.K_x) if solver == "reduced"
                      else None)
+        self._ric = (RiccatiProblem(self.C, m, N, self.q_yr, self.q_u, qd, self.K_x, self.K_r)
+                     if solver == "riccati" else None)
         self._red_ok = False
         self._ne_built = False                                # H of this cycle factored
         self._ne_grad = False                                 # g of this cycle formed
@@ -417,6 +421,8 @@ class MpcProblem:
         np.copyto(self._A, A)
         np.copyto(self._B, B)
         self._ne_built = self._ne_grad = False
+        if self._ric is not None:                             # all of it in solve(): one kernel
+            return
         if self._qr is not None:
             self._qr.build(A, B)
             return
@@ -438,6 +444,9 @@ class MpcProblem:
             return self.U, self.sqrt_j
         np.copyto(self._x, x)                                 # for qp_data()
         np.copyto(self._R, R)
+        if self._ric is not None:                             # C-contiguous copies: the kernel's layout
+            self.sqrt_j = self._ric.solve(self._A, self._B, self._x, self._R, self.U)
+            return self.U, self.sqrt_j
         if self._qr is not None:
             self.sqrt_j = self._qr.solve(x, R, self.U)
             return self.U, self.sqrt_j
@@ -471,8 +480,11 @@ class MpcProblem:
     def first_move_hessian(self) -> np.ndarray:
         """W⁻¹ (m, m): Hessian of J in the first move after eliminating the others. RT-safe.
 
-        Uses the factor of the last :meth:`solve` (Cholesky or QR R_1, both R with RᵀR = 𝒜ᵀ𝒜).
+        Uses the factor of the last :meth:`solve` (Cholesky or QR R_1, both R with RᵀR = 𝒜ᵀ𝒜;
+        riccati: H_uu of its first step, the same matrix, computed by the recursion).
         """
+        if self._ric is not None:
+            return self._ric.first_hessian
         src: StackedLeastSquares | CondensedProblem = self._qr if self._qr is not None else self._condensed()
         Z, _ = lapack.dpotrs(src.factor, self._E, lower=src.factor_lower)
         return np.linalg.inv(Z[:self.m])

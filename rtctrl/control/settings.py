@@ -31,8 +31,23 @@ KINDS: dict[str, Kind] = {
     "ha": Kind("reference_law", True, "H_a reference law u = K_x x + K_r r"),
     "h2": Kind("reference_law", True, "H2 reference law (a = 0)"),
     "hinf": Kind("reference_law", True, "H-infinity reference law (a -> inf)"),
+    "ha_output_feedback": Kind("output_feedback", True,
+                               "H_a dynamic output feedback (eq. 8) of controller.ha_design on the measured "
+                               "y - r about the reference's nominal trajectory, plus its nominal torque"),
     "computed_torque": Kind("computed_torque", False, "computed torque with minimum-norm distribution"),
 }
+
+
+#: ``controller.estimator`` values (:func:`estimator_for` resolves ``auto``).
+ESTIMATORS = ("auto", "design", "kalman")
+
+
+def estimator_for(estimator: str, a: float) -> str:
+    """The estimator ``controller.estimator`` names at the design level ``a`` (nat/step, resolved):
+    ``auto`` -> ``design`` (the anisotropic filter) when a > 0, ``kalman`` (its a = 0 member) at a = 0."""
+    if estimator != "auto":
+        return estimator
+    return "design" if a > 0 else "kalman"
 
 
 @dataclass(frozen=True)
@@ -76,19 +91,35 @@ class ControllerConfig:
         "ha", choices=("ha", "h2", "hinf"),
         doc="design whose gains K_x, K_r (mpc_ha_reference) or output-feedback controller "
             "(mpc_ha_attenuation) and filter the MPC kinds use")
+    ha_law: str = setting(
+        "reference", choices=("reference", "output_feedback"),
+        doc="u_Ha inside mpc_ha_reference (eq. 31): reference = the reference law K_x x + K_r r (eq. 3, "
+            "the paper's); output_feedback = the H_a dynamic output-feedback controller (eq. 8) of "
+            "controller.ha_design on y - r about the reference's nominal trajectory, predicted over "
+            "the horizon (see docs/mathematics.md)")
+    reference_feedforward: str = setting(
+        "static", choices=("static", "preview"),
+        doc="reference part of the reference laws (ha, h2, hinf and the u_Ha of mpc_ha_reference with "
+            "ha_law = reference): static = K_r r (eq. 3, unit DC gain); preview = our extension beyond "
+            "the paper, the nominal feed-forward u* + K_x (x - x*) of the reference's state and torque "
+            "(one step of preview; no velocity lag)")
     estimator: str = setting(
-        "kalman", choices=("design", "kalman"),
+        "auto", choices=ESTIMATORS,
         doc="state estimator: kalman = the steady-state Kalman filter, the a = 0 anisotropic "
             "estimator, matched to the white (mean anisotropy 0) disturbance; design = the filter "
             "(H, G) synthesised with the design used (the a = design.a anisotropic filter for ha; "
-            "controller.ha_design for the MPC kinds)")
+            "controller.ha_design for the MPC kinds); auto = design when the design's level "
+            "design.a (after auto) is > 0, kalman when it is 0 (the filter of the design the law "
+            "uses: with kind or ha_design hinf / h2, that design's filter)")
     estimator_form: str = setting(
         "absolute", choices=("absolute", "deviation"),
         doc="absolute: x_hat propagated with A(x_hat), B(x_hat); deviation: paper eq. (1)/(13), "
             "x_hat = x* + dx_hat with the nominal x* propagated under u_r")
     solver: str = setting(
-        "cholesky", choices=("cholesky", "qr", "reduced"),
-        doc="MPC least-squares solve, all with the same optimum: qr = orthogonal-triangular "
+        "riccati", choices=("riccati", "cholesky", "qr", "reduced"),
+        doc="MPC least-squares solve, all with the same optimum: riccati = the backward Riccati "
+            "recursion over the horizon and the forward pass, one compiled (numba) kernel per cycle, "
+            "O(N) instead of O(N^3) (the fastest); qr = orthogonal-triangular "
             "decomposition of the stacked square-root system (paper eqs. 39-41); cholesky = its "
             "normal equations, formed from the block-Toeplitz structure without the stacked matrix; "
             "reduced = the exact reduction to the 2 generalised forces per step of the over-actuated "

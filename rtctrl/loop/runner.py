@@ -86,7 +86,7 @@ from rtctrl.errors import DriveStateError, TimingError
 from rtctrl.loop.scheduler import Deadlines, RealtimeSession
 from rtctrl.loop.settings import LoopConfig
 from rtctrl.loop.sinks import ArraySink
-from rtctrl.loop.stats import DeadlineStats
+from rtctrl.loop.stats import CHUNK as STATS_CHUNK, DeadlineStats
 from rtctrl.loop.supervisor import Supervisor
 from rtctrl.protocols import Clock, CommandSource, Controller, DriveSet, RecordSink
 from rtctrl.record import SAFETY, SafetyCode, SolverStatus, new_records
@@ -96,8 +96,14 @@ from rtctrl.record import SAFETY, SafetyCode, SolverStatus, new_records
 _KEEP_MAX = 2_000_000
 #: Controller calls before the first cycle (results discarded, estimate reset after them).
 _WARM_UP = 3
+#: Noted cycles from which the loop accounts its statistics (:meth:`DeadlineStats.flush`) where
+#: a cycle leaves the time for it (every cycle on the simulated clock).
+_STATS_FLUSH_AT = 256
 #: Extra periods after the stop during which the final drive states are read.
 _SETTLE_CYCLES = 5
+#: The record fields the loop fills every cycle with one tuple store, in this order.
+_TIMING_FIELDS = ("cycle", "seq", "command_age", "t_deadline", "t_wake", "lateness", "d_read", "d_compute",
+                  "d_write", "d_total", "missed", "skipped")
 #: s, at most one ``stall`` event per this interval, except for a stall 25 % longer than any
 #: before (every stall is counted in ``stalls``)
 STALL_EVENT_SPACING = 0.5
@@ -229,6 +235,7 @@ class CycleLoop:
         self.progress, self.stop, self.plane = progress, stop, plane
         self.buf = new_records(1)
         self.stats = DeadlineStats(settings.hist_bin, settings.hist_max, keep=min(self.n_cycles, _KEEP_MAX))
+        self.flush_cost = 0.0                       # s, one statistics chunk (measured by the warm-up)
         self.sup = Supervisor(settings, drives)
         if plane is not None:
             plane.sup = self.sup
@@ -340,6 +347,13 @@ class CycleLoop:
             for _ in range(_WARM_UP):
                 controller.update(0, fb, scratch)
             controller.reset(theta0, clock.now())
+            # the statistics' accounting too: its first chunk (cold numpy paths) seeds the loop's budget
+            noted = DeadlineStats(keep=STATS_CHUNK)
+            for _ in range(STATS_CHUNK):
+                noted.add(0.0, 0.0, 0.0, False, 0)
+            t0 = clock.now()
+            noted.flush(STATS_CHUNK)
+            self.flush_cost = clock.now() - t0
         except BaseException:
             _safe(self.drives.quick_stop, self.drives)   # never leave enabled drives behind
             raise
@@ -352,14 +366,13 @@ class CycleLoop:
         stats, sup, dl = self.stats, self.sup, self.deadlines
         buf = self.buf
         rec = buf[0]                                # the one reused record (a view into buf)
-        # per-field views of buf, made once: an item store into them is ~10x cheaper than rec[name] = x
-        (f_cycle, f_deadline, f_wake, f_late, f_read, f_comp, f_write, f_total, f_missed, f_skipped,
-         f_state, f_safety) = (buf[name] for name in ("cycle", "t_deadline", "t_wake", "lateness", "d_read",
-                                                      "d_compute", "d_write", "d_total", "missed", "skipped",
-                                                      "drive_state", "safety"))
+        # per-field views of buf, made once: an item store into them is ~10x cheaper than rec[name] = x;
+        # the loop's own scalar fields through one multi-field view: one tuple store per cycle
+        f_timing = buf[list(_TIMING_FIELDS)]
+        f_state, f_safety = buf["drive_state"], buf["safety"]
         f_theta, f_status, f_u = buf["theta"][0], buf["drive_status"][0], buf["u"][0]
-        f_y, f_r = buf["y"][0], buf["r"][0]
-        f_seq, f_age, f_solver = buf["seq"], buf["command_age"], buf["solver_status"]
+        f_y, f_r, f_xhat = buf["y"][0], buf["r"][0], buf["xhat"][0]
+        f_solver = buf["solver_status"]
         fallback = int(SolverStatus.FALLBACK)
         ACTIVE = DriveState.ACTIVE
         stall_gap = 2.0 * period                    # a gap between two wakes longer than this is a stall
@@ -367,6 +380,8 @@ class CycleLoop:
         stall_max = 0.0
         stall_quiet = -math.inf                     # no stall event before this time (rate limit)
         write = TimeBudget()                        # the write's duration: reserved before the deadline
+        flush = TimeBudget()                        # the statistics' accounting: made where it fits
+        flush.observe(self.flush_cost)              # seeded by the warm-up's chunk, never from 0
         t_cmd = now_ = clock.now()                  # when the drives got their newest command
         t_prev = now_ - period                      # the previous cycle's wake-up
         k_traj = 0                                  # trajectory clock (cycles)
@@ -439,7 +454,7 @@ class CycleLoop:
                         controller.deadline = t_deadline + period - write.value
                         u = controller.update(k_traj, fb, rec)
                         t_write = now()
-                        code, text = sup.check_update(rec, u)
+                        code, text = sup.check_update(f_xhat, f_y, u)
                         age = t_write - t_cmd
                         if code == SafetyCode.OK:
                             code, text = sup.check_command_age(age)
@@ -472,18 +487,8 @@ class CycleLoop:
                 d_compute = t_write - t_upd if u is not None else 0.0
                 fell_back = u is not None and f_solver[0] == fallback
                 stats.add(t_wake - t_deadline, d_compute, t_done - t_read, missed, skipped, fell_back, age)
-                f_cycle[0] = k
-                f_seq[0] = executed
-                f_age[0] = age
-                f_deadline[0] = t_deadline
-                f_wake[0] = t_wake
-                f_late[0] = t_wake - t_deadline
-                f_read[0] = t_upd - t_read
-                f_comp[0] = d_compute
-                f_write[0] = t_done - t_write
-                f_total[0] = t_done - t_read
-                f_missed[0] = missed
-                f_skipped[0] = skipped
+                f_timing[0] = (k, executed, age, t_deadline, t_wake, t_wake - t_deadline, t_upd - t_read, d_compute,
+                               t_done - t_write, t_done - t_read, missed, skipped)     # _TIMING_FIELDS
                 f_theta[:] = fb.angle
                 f_status[:] = fb.status
                 f_state[0] = int(drives.state)
@@ -494,8 +499,10 @@ class CycleLoop:
                     sink.push(rec)
                 executed += 1
                 if u is not None:
-                    ex = float(f_y[0] - f_r[0])
-                    ey = float(f_y[1] - f_r[1])
+                    y0, y1 = f_y.tolist()
+                    r0, r1 = f_r.tolist()
+                    ex = y0 - r0
+                    ey = y1 - r1
                     e2 = ex * ex + ey * ey
                     sq_sum += e2
                     tracked += 1
@@ -510,6 +517,13 @@ class CycleLoop:
                         reason = "safety"          # (no fault_reset can come without the sidecar)
                         break
                     running = False                # the command plane waits for fault_reset
+                if stats.pending >= _STATS_FLUSH_AT:   # one bounded chunk, in the time left before the
+                    t_flush = now()                    # next deadline (with a margin: twice the budget)
+                    if t_deadline + period - t_flush > 2.0 * flush.value:
+                        stats.flush(STATS_CHUNK)
+                        flush.observe(now() - t_flush)
+                    else:
+                        flush.shrink()                 # tried again soon (a full buffer accounts one chunk)
                 skipped = dl.advance(t_done)
                 pending = skipped if wrote else 0      # carried through at the next cycle's start
                 if running and wrote:

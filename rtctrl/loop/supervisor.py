@@ -76,16 +76,19 @@ class Supervisor:
 
     # ------------------------------------------------------------------ checks
     def check_feedback(self, fb: Any) -> tuple[SafetyCode, str]:
-        """Fault bits, drive-set state, stale samples, finite angles. RT-safe when nothing is wrong."""
-        if fb.fault.any():
+        """Fault bits, drive-set state, stale samples, finite angles. RT-safe when nothing is wrong.
+
+        On Python lists of the few values (``tolist``): a numpy reduction on a 4-vector costs
+        several us, a list and a few float calls well under one."""
+        if True in fb.fault.tolist():
             return SafetyCode.DRIVE_FAULT, f"drive fault on drive(s) {_which(fb.fault)}"
         if self.drives.state == DriveState.FAULT:
             return SafetyCode.DRIVE_FAULT, "drive set entered FAULT"
-        if fb.stale.max() > self.stale_limit:
+        if max(fb.stale.tolist()) > self.stale_limit:
             stale = fb.stale > self.stale_limit
             return (SafetyCode.STALE_FEEDBACK,
                     f"no fresh feedback for more than {self.stale_limit} cycles on drive(s) {_which(stale)}")
-        if not np.isfinite(fb.angle).all():
+        if not all(map(math.isfinite, fb.angle.tolist())):
             return SafetyCode.NONFINITE, "drive angle not finite"
         return SafetyCode.OK, ""
 
@@ -102,15 +105,16 @@ class Supervisor:
                 found = mapped, f"drive event {code}: {text}"
         return found
 
-    def check_update(self, rec: np.void, u: np.ndarray) -> tuple[SafetyCode, str]:
-        """A plausible estimate (``rec`` fields y, xhat: the divergence rule) and a finite command.
+    def check_update(self, xhat: np.ndarray, y: np.ndarray, u: np.ndarray) -> tuple[SafetyCode, str]:
+        """A plausible estimate (the cycle's ``xhat`` (4,) and measured tool position ``y`` (2,), the
+        record's fields: the divergence rule) and a finite command ``u``.
 
-        RT-safe when nothing is wrong.
+        RT-safe when nothing is wrong (on Python lists of the values, as :meth:`check_feedback`).
         """
-        xhat = rec["xhat"]
-        y = rec["y"]
-        dist = math.hypot(xhat[0] - y[0], xhat[1] - y[1])
-        finite = math.isfinite(dist) and bool(np.isfinite(xhat).all())
+        x = xhat.tolist()
+        yy = y.tolist()
+        dist = math.hypot(x[0] - yy[0], x[1] - yy[1])
+        finite = math.isfinite(dist) and all(map(math.isfinite, x))
         if finite and dist <= self.divergence_limit:
             self._beyond = 0
         else:
@@ -121,7 +125,7 @@ class Supervisor:
                            f"|p_hat - y| = {dist:.3g} m > {self.divergence_limit:g} m for {self._beyond} cycles")
                     return SafetyCode.ESTIMATOR_DIVERGED, f"estimator diverged: {why}"
                 self.divergence_warnings += 1
-        if not np.isfinite(u).all():
+        if not all(map(math.isfinite, u.tolist())):
             return SafetyCode.NONFINITE, "torque command not finite"
         return SafetyCode.OK, ""
 

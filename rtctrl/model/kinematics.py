@@ -89,7 +89,8 @@ class Kinematics:
 
         The single-pose fast path (plain float arithmetic, ~15 ns per operation against
         ~0.5 us per numpy call on a length-4 array); the formulas of :meth:`legs`.
-        :meth:`~rtctrl.model.dynamics.Dynamics.stage` repeats them inline, operation for operation.
+        The plant's compiled kernels (:func:`~rtctrl.model.dynamics.rk4_zoh`, ``terms_kernel``)
+        repeat them inline, operation for operation (bitwise-tested).
         """
         l1, l2, c0, c1, sb_min = self.l1, self.l2, self._ik_c0, self._ik_c1, self.params.sin_beta_min
         out = []

@@ -77,8 +77,10 @@ class DisturbanceConfig:
                              "white model's power sum(sigma_w^2)")
     alpha: float = setting(0.0, unit="1", doc="model ar: AR(1) coefficient of every channel not set by "
                                               "alpha_a / alpha_y; 0 = white noise", ge=0, lt=1)
-    alpha_a: tuple[float, ...] = setting((), unit="1", doc="model ar: AR(1) coefficients of the two "
-                                                           "acceleration channels (empty = alpha)", gt=-1, lt=1)
+    alpha_a: tuple[float, ...] = setting((0.9, 0.9), unit="1", doc="model ar: AR(1) coefficients of the "
+                                         "two acceleration channels (empty = alpha); the default 0.9 per 2 ms "
+                                         "step is a slowly varying force (correlation time 19 ms), see "
+                                         "docs/comparison.md", gt=-1, lt=1)
     alpha_y: tuple[float, ...] = setting((), unit="1", doc="model ar: AR(1) coefficients of the two "
                                                            "measurement channels (empty = alpha)", gt=-1, lt=1)
     sigma_w: tuple[float, ...] = setting((1.0, 1.0, 1.0, 1.0), unit="1",

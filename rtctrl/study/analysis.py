@@ -85,16 +85,18 @@ def t_interval(values: Sequence[float], level: float = 0.95) -> tuple[int, float
     return n, mean, mean - half, mean + half
 
 
-def summarise(rows: Sequence[dict[str, Any]], columns: Sequence[str] = COLUMNS) -> list[dict[str, Any]]:
-    """Per (kind, disturbance), in first-seen order: n and mean / low / high of each column
-    (``<col>_mean``, ``<col>_low``, ``<col>_high``) over the successful runs."""
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+def summarise(rows: Sequence[dict[str, Any]], columns: Sequence[str] = COLUMNS,
+              by: Sequence[str] = ("kind", "disturbance")) -> list[dict[str, Any]]:
+    """Per group of equal ``by`` values (default: kind, disturbance), in first-seen order: the ``by``
+    values, n and mean / low / high of each column (``<col>_mean``, ``<col>_low``, ``<col>_high``)
+    over the successful runs."""
+    groups: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for row in rows:
-        groups.setdefault((row["kind"], row["disturbance"]), []).append(row)
+        groups.setdefault(tuple(row[k] for k in by), []).append(row)
     out = []
-    for (kind, dist), grp in groups.items():
+    for key, grp in groups.items():
         ok = [r for r in grp if not r.get("error")]
-        entry: dict[str, Any] = {"kind": kind, "disturbance": dist, "n": len(ok), "failed": len(grp) - len(ok)}
+        entry: dict[str, Any] = {**dict(zip(by, key)), "n": len(ok), "failed": len(grp) - len(ok)}
         for col in columns:
             _, mean, lo, hi = t_interval([r[col] for r in ok])
             entry[f"{col}_mean"], entry[f"{col}_low"], entry[f"{col}_high"] = mean, lo, hi

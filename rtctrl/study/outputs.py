@@ -9,7 +9,13 @@
                         intervals, and whether the claim (``mpc_ha_reference`` beats ``mpc``)
                         holds, from the paired differences on the same seeds;
 * ``study_induced.png`` disturbance-induced RMS of z and RMS torque increment per kind and disturbance;
-* ``study_paired.png``  paired differences mpc_ha_reference − mpc (% of mpc's mean) with intervals.
+* ``study_paired.png``  paired differences mpc_ha_reference − mpc (% of mpc's mean) with intervals;
+* with ``--pareto``: ``pareto.csv`` (per kind x disturbance x grid point: point, q_u, q_du, n, failed,
+  ``front_kind``, ``front_all`` and ``<col>_mean/_low/_high``) and ``study_pareto.png`` (the points
+  and each kind's front per disturbance);
+* with ``--tune``: ``tuning.csv`` (per disturbance x q_u of the calibration: n, failed, mean /
+  low / high of the tuning metric, chosen) and ``tuned.json`` (per disturbance: the chosen
+  ``q_u``, ``q_yr``, the metric and its interval, calibration and evaluation seeds, the grid).
 
 Figures use the Agg canvas (no pyplot state). Not RT.
 """
@@ -80,7 +86,8 @@ def report_markdown(res: StudyResult) -> str:
     shown = [c for c, _ in CLAIM_METRICS]
     for name, d in res.disturbances.items():
         lines += [f"## {name}", "", f"Model `{d['model']}`, mean anisotropy {d['mean_anisotropy']:.4g} nat/step, "
-                                    f"power {d['power']:.4g} (shaping filter of order {d['filter']['n']}).", ""]
+                                    f"power {d['power']:.4g} (shaping filter of order {d['filter']['n']}); "
+                                    f"designs at a = {d['design_a']:.4g}.", ""]
         if claim:
             pc = [(c, text, paired(res.rows, name, BASE, PROPOSED, c)) for c, text in CLAIM_METRICS]
             head = pc[0][2]
@@ -104,7 +111,7 @@ def report_markdown(res: StudyResult) -> str:
             lines.append(f"| {kind} | {s['n']} | " + " | ".join(
                 _fmt(s[f"{c}_mean"], s[f"{c}_low"], s[f"{c}_high"]) for c in shown) + " |")
         lines.append("")
-    return "\n".join(lines)
+    return "\n".join(lines + _grid_report(res))
 
 
 def _figure(width: float, height: float) -> Figure:
@@ -159,6 +166,87 @@ def plot_paired(path: Path, res: StudyResult) -> None:
     fig.savefig(path)
 
 
+PARETO_FIELDS = ("kind", "disturbance", "point", "q_u", "q_du", "n", "failed", "front_kind", "front_all")
+
+
+def write_pareto(path: Path, table: Sequence[dict[str, Any]]) -> None:
+    """``pareto.csv`` (see the module docstring)."""
+    keys = list(PARETO_FIELDS) + [f"{c}_{s}" for c in COLUMNS for s in ("mean", "low", "high")]
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(keys)
+        for r in table:
+            w.writerow([_cell(r[k]) for k in keys])
+
+
+def plot_pareto(path: Path, table: Sequence[dict[str, Any]], x: str, y: str) -> None:
+    """Per disturbance: every grid point's means of ``x`` (tracking) and ``y`` (effort) with 95 %
+    intervals, each kind's front joined by a line."""
+    names = list(dict.fromkeys(t["disturbance"] for t in table))
+    kinds = list(dict.fromkeys(t["kind"] for t in table))
+    fig = _figure(max(5.0, 4.5 * len(names)), 4.5)
+    axes = np.atleast_1d(fig.subplots(1, max(1, len(names))))
+    for ax, name in zip(axes, names):
+        for i, kind in enumerate(kinds):
+            pts = [t for t in table if t["disturbance"] == name and t["kind"] == kind]
+            if not pts:
+                continue
+            xs, ys = (np.array([t[f"{c}_mean"] for t in pts]) for c in (x, y))
+            xerr = np.nan_to_num(np.vstack([xs - [t[f"{x}_low"] for t in pts], [t[f"{x}_high"] for t in pts] - xs]))
+            yerr = np.nan_to_num(np.vstack([ys - [t[f"{y}_low"] for t in pts], [t[f"{y}_high"] for t in pts] - ys]))
+            ax.errorbar(xs, ys, xerr=xerr, yerr=yerr, fmt="o", ms=4, capsize=2, alpha=0.6, color=f"C{i}", label=kind)
+            on = sorted((t[f"{x}_mean"], t[f"{y}_mean"]) for t in pts if t["front_kind"])
+            if on:
+                ax.plot(*zip(*on), "-", color=f"C{i}")
+        ax.set_title(name)
+        ax.set_xlabel(f"{x} [{_UNITS[x]}]")
+        ax.set_ylabel(f"{y} [{_UNITS[y]}]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.savefig(path)
+
+
+def write_tuning(csv_path: Path, json_path: Path, tuning: dict[str, dict[str, Any]]) -> None:
+    """``tuning.csv`` and ``tuned.json`` (see the module docstring)."""
+    with open(csv_path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["disturbance", "q_u", "n", "failed", "metric", "mean", "low", "high", "chosen"])
+        for dist, t in tuning.items():
+            for g in t["grid"]:
+                w.writerow([dist] + [_cell(g[k]) for k in ("q_u", "n", "failed")] + [t["metric"]]
+                           + [_cell(g[k]) for k in ("mean", "low", "high")] + [g["q_u"] == t["q_u"]])
+    json_path.write_text(json.dumps(tuning, indent=1))
+
+
+def _grid_report(res: StudyResult) -> list[str]:
+    lines: list[str] = []
+    if res.tuning:
+        lines += ["## Tuned MPC (`mpc_tuned`)", "",
+                  "Weights calibrated per disturbance on seeds disjoint from the evaluation seeds "
+                  "(tuning.csv, tuned.json); the evaluation runs of `mpc_tuned` use them.", "",
+                  "| disturbance | chosen q_u (every drive) | q_yr | metric: mean [95 % CI] | calibration seeds |",
+                  "|---|---|---|---|---|"]
+        for dist, t in res.tuning.items():
+            q = "none usable (configured weights kept)" if t["q_u"] is None else f"{t['q_u']:g}"
+            lines.append(f"| {dist} | {q} | {', '.join(f'{v:g}' for v in t['q_yr'])} | `{t['metric']}` "
+                         f"{_fmt(t['mean'], t['low'], t['high'])} | {', '.join(map(str, t['seeds']))} |")
+        lines.append("")
+    if res.pareto and res.grid is not None:
+        x, y = res.grid.objectives
+        lines += ["## Pareto fronts over q_u and q_du", "",
+                  f"Objectives `{x}` (tracking) and `{y}` (effort), means over the evaluation seeds; the points "
+                  "on the front over every kind (pareto.csv `front_all`):", ""]
+        from rtctrl.study.grid import pareto_table
+
+        table = pareto_table(res.pareto, x, y)
+        for name in dict.fromkeys(t["disturbance"] for t in table):
+            on = [t for t in table if t["disturbance"] == name and t["front_all"]]
+            lines.append(f"* {name}: " + "; ".join(f"{t['kind']} {t['point']} ({t[f'{x}_mean']:.4g}, "
+                                                  f"{t[f'{y}_mean']:.4g})" for t in on))
+        lines.append("")
+    return lines
+
+
 def write_outputs(out_dir: Path, res: StudyResult) -> list[Path]:
     """Write every file of the module docstring into ``out_dir``; returns the paths."""
     out_dir = Path(out_dir)
@@ -173,4 +261,14 @@ def write_outputs(out_dir: Path, res: StudyResult) -> list[Path]:
     if BASE in res.kinds and PROPOSED in res.kinds:
         paths.append(out_dir / "study_paired.png")
         plot_paired(paths[-1], res)
+    if res.pareto and res.grid is not None:
+        from rtctrl.study.grid import pareto_table
+
+        table = pareto_table(res.pareto, *res.grid.objectives)
+        paths += [out_dir / "pareto.csv", out_dir / "study_pareto.png"]
+        write_pareto(paths[-2], table)
+        plot_pareto(paths[-1], table, *res.grid.objectives)
+    if res.tuning:
+        paths += [out_dir / "tuning.csv", out_dir / "tuned.json"]
+        write_tuning(paths[-2], paths[-1], res.tuning)
     return paths

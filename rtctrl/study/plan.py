@@ -33,18 +33,22 @@ FORMAT = 1
 
 @dataclass(frozen=True)
 class RunSpec:
-    """One disturbed run of the study and its undisturbed twin (``cfg``, ``twin``: whole configurations)."""
+    """One disturbed run of the study and its undisturbed twin (``cfg``, ``twin``: whole configurations);
+    ``point`` = (q_u, q_du) of a weight grid point (:mod:`rtctrl.study.grid`; q_du NaN where the kind
+    has none), None for a run at the configured weights."""
 
     kind: str
     disturbance: str
     seed: int
     cfg: Config
     twin: Config
+    point: tuple[float, float] | None = None
 
     @property
     def label(self) -> str:
-        """``kind/disturbance/seed``."""
-        return f"{self.kind}/{self.disturbance}/{self.seed}"
+        """``kind/disturbance/seed``, with ``@q_u=..,q_du=..`` for a grid point."""
+        at = "" if self.point is None else f"@q_u={self.point[0]:g},q_du={self.point[1]:g}"
+        return f"{self.kind}{at}/{self.disturbance}/{self.seed}"
 
 
 def _number(text: str, spec: str) -> float:
@@ -80,9 +84,10 @@ def twin_of(cfg: Config) -> Config:
     return dataclasses.replace(cfg, disturbance=dataclasses.replace(cfg.disturbance, enabled=False, seed=0))
 
 
-def make_plan(cfg: Config, kinds: Sequence[str], disturbances: Sequence[str], seeds: int) -> list[RunSpec]:
+def make_plan(cfg: Config, kinds: Sequence[str], disturbances: Sequence[str], seeds: int,
+              offset: int = 0) -> list[RunSpec]:
     """Every (kind, disturbance, seed) of the study on ``cfg`` (taken as given, e.g. with the
-    comparison's mismatch), in that nesting order."""
+    comparison's mismatch), in that nesting order; seeds ``disturbance.seed + offset + 0 .. seeds - 1``."""
     if seeds < 1:
         raise ConfigError("--seeds", f"must be >= 1, got {seeds}")
     sections = {d: parse_disturbance(d, cfg.disturbance) for d in disturbances}
@@ -90,7 +95,7 @@ def make_plan(cfg: Config, kinds: Sequence[str], disturbances: Sequence[str], se
     for kind in kinds:
         for name, section in sections.items():
             for i in range(seeds):
-                seed = cfg.disturbance.seed + i
+                seed = cfg.disturbance.seed + offset + i
                 c = with_kind(dataclasses.replace(cfg, disturbance=dataclasses.replace(section, seed=seed)), kind)
                 out.append(RunSpec(kind, name, seed, c, twin_of(c)))
     return out
