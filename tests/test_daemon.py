@@ -160,7 +160,10 @@ def test_a_stall_beyond_the_command_age_limit_is_a_safety_stop_exit_3_with_one_l
     assert age_ms >= 600 and "> 200 ms (loop stalled)" in lines[0]
     s = json.loads((tmp_path / "m.json").read_text())
     assert s["reason"] == "safety" and s["safety_name"] == "command_age"
-    assert s["final"]["state"] == "INACTIVE" and s["final"]["torque"] == [0.0] * 4
+    # two safe ends, both right after a 600 ms stall: the master's quick stop (INACTIVE), or, when the
+    # resumed process stepped the sim drives first, their own drives.command_timeout (200 ms) reaction
+    # (FAULT, what real drives on their own clock do during such a stall); zero torque either way
+    assert s["final"]["state"] in ("INACTIVE", "FAULT") and s["final"]["torque"] == [0.0] * 4
 
 
 def test_a_stall_within_the_command_age_limit_is_one_recorded_event(tmp_path):

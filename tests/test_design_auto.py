@@ -65,7 +65,7 @@ def test_auto_with_the_worst_case_is_refused_naming_design_a():
         assert err.value.key == "design.a" and "worst_case" in err.value.reason
     with pytest.raises(ConfigError) as err:
         _ = cfg.design.level
-    assert err.value.key == "a" and "not resolved" in err.value.reason
+    assert err.value.key == "design.a" and "not resolved" in err.value.reason
 
 
 @pytest.mark.parametrize("override, key, words", [
