@@ -9,7 +9,7 @@ python -c 'while True: pass' & HOG2=$!
 trap 'kill $HOG1 $HOG2 2>/dev/null' EXIT
 echo "two CPU hogs running: pids $HOG1 $HOG2; load average: $(cut -d' ' -f1-3 /proc/loadavg)"
 start=$(date +%s)
-python -m pytest -q -n 2 --dist loadfile "$@"   # what CI runs (.ci/run)
+python -m pytest -q -n 2 --dist loadfile -m "not serial" "$@" && python -m pytest -q -m serial "$@"   # as CI (.ci/run)
 rc=$?
 echo "suite exit code $rc after $(( $(date +%s) - start )) s beside two CPU hogs; load average: $(cut -d' ' -f1-3 /proc/loadavg)"
 exit $rc

@@ -26,6 +26,10 @@ from rtctrl.errors import TelemetryError
 from telemetry_fixtures import (Collector, FakeDaemon, connected, free_port, nonce, send, sidecar_of,
                                 wait_for)
 
+#: machine-wide state (/dev/shm segments, loopback daemons) or load-sensitive: the serial phase of the
+#: suite (pyproject.toml markers), never beside another test file
+pytestmark = pytest.mark.serial
+
 
 def _alive(pid: int) -> bool:
     try:

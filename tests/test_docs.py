@@ -131,8 +131,9 @@ def test_readme_is_a_front_page():
 def test_readme_keeps_the_quick_start_commands():
     text = README.read_text(encoding="utf-8")
     ci = (REPO / ".ci" / "run").read_text(encoding="utf-8")
-    assert "python -m pytest -q -n 2 --dist loadfile" in ci
-    for line in ('pip install -e ".[dev]" && python -m pytest -q -n 2 --dist loadfile',
+    tests = 'python -m pytest -q -n 2 --dist loadfile -m "not serial" && python -m pytest -q -m serial'
+    assert tests in ci
+    for line in (f'pip install -e ".[dev]" && {tests}',
                  "pip install -e . && rtctrl run --config config/default.yaml --duration 7 "
                  "--set loop.realtime.sched_fifo=true"):
         assert f"\n{line}\n" in text, f"README.md lost the quick-start command: {line}"

@@ -24,8 +24,13 @@ import pytest
 from rtctrl import config
 from rtctrl.errors import TelemetryError
 
+
 from telemetry_fixtures import (ROOT, Collector, FakeDaemon, connected, free_port, nonce, send, session, shm_segments,
                                 sidecar_of, wait_for)
+
+#: machine-wide state (/dev/shm segments, loopback daemons) or load-sensitive: the serial phase of the
+#: suite (pyproject.toml markers), never beside another test file
+pytestmark = pytest.mark.serial
 
 
 @pytest.fixture
@@ -223,6 +228,7 @@ import sys, time
 sys.path.insert(0, {root!r})
 from rtctrl import config
 from rtctrl.telemetry.sidecar import Sidecar
+
 
 if __name__ == "__main__":
     cfg = config.load(None, ["telemetry.enabled=false"])

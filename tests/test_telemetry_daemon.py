@@ -18,7 +18,13 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
+
+#: machine-wide state (/dev/shm segments, loopback daemons) or load-sensitive: the serial phase of the
+#: suite (pyproject.toml markers), never beside another test file
+pytestmark = pytest.mark.serial
+
 
 ROOT = Path(__file__).resolve().parents[1]
 
