@@ -282,10 +282,15 @@ def _anon_mb(pid: int) -> float:
 
 
 def test_sidecar_memory_stays_flat(tmp_path):
-    """Records offered at 40 kHz for 24 s (the sidecar takes ~12 kHz of them: a 500 Hz run's 10 minutes)
-    through recording, telemetry and the command plane. Before, the sidecar kept every cycle's durations
-    (24 B a cycle, in a doubling buffer: ~1 MB/min at 500 Hz; here +3 MB at once when it doubled past 262144
-    cycles, +6 MB over the second half); now its memory is bounded: flat over the second half."""
+    """Records offered at 40 kHz through recording, telemetry and the command plane, for at least 24 s and
+    until the sidecar has taken 3 x STATS_KEEP of them (on a quiet machine it takes ~12 kHz: ~300000, a
+    500 Hz run's 10 minutes; beside two CPU hogs under 1 kHz, so the soak runs longer). Before, the sidecar
+    kept every cycle's durations (24 B a cycle, in a doubling buffer: ~1 MB/min at 500 Hz; +3 MB at once
+    when it doubled past 262144 cycles, +6 MB over the second half); now its memory is bounded: flat over
+    the second half."""
+    from rtctrl.record import new_records
+    from rtctrl.telemetry.sidecar import STATS_KEEP
+
     port = free_port()
     cfg = config.load(None, [f"telemetry.listen=[tcp/127.0.0.1:{port}]", "telemetry.commands=true",
                              "telemetry.decimation=100", "telemetry.status_period=0.2"])
@@ -294,16 +299,16 @@ def test_sidecar_memory_stays_flat(tmp_path):
     z = session(f"tcp/127.0.0.1:{port}")
     received = [0]
     sub = z.declare_subscriber("rtctrl/pkm/**", lambda s: received.__setitem__(0, received[0] + 1))
-    from rtctrl.record import new_records
 
     rec = new_records(1)[0]
-    rate, seconds = 40000.0, 24.0
+    rate, min_seconds, min_records, give_up = 40000.0, 24.0, 3 * STATS_KEEP, 600.0
     samples: list[tuple[float, float]] = []
     try:
         t0 = time.monotonic()
         k = 0
         next_sample = 0.0
-        while (now := time.monotonic() - t0) < seconds:
+        while (now := time.monotonic() - t0) < min_seconds or side.sink.consumed < min_records:
+            assert now < give_up, f"the sidecar took only {side.sink.consumed} records in {give_up:g} s"
             while k <= now * rate:                   # as fast as the sidecar takes them: the ring drops the rest
                 rec["cycle"], rec["t_wake"], rec["t_deadline"] = k, t0 + k / rate, t0 + k / rate
                 rec["lateness"] = 1e-5 * (k % 97)
@@ -319,13 +324,11 @@ def test_sidecar_memory_stays_flat(tmp_path):
         side.stop()
         sub.undeclare()
         z.close()
-    from rtctrl.telemetry.sidecar import STATS_KEEP
 
-    # (on a quiet machine it takes ~300000; under load fewer, but always past its bounded buffers)
-    assert res["records_consumed"] > 2 * STATS_KEEP and res["failures"] == {} and received[0] > 0, res
+    assert res["records_consumed"] >= min_records and res["failures"] == {} and received[0] > 0, res
     t = np.array([s[0] for s in samples])
     rss = np.array([s[1] for s in samples])
-    second = rss[t >= seconds / 2]
+    second = rss[t >= t[-1] / 2]
     growth = second.max() - second[0]
     # the old unbounded buffer grew 6 MB over the second half; allocator and zenoh noise reach ~2 MB
     assert growth < 3.0, f"RSS grew {growth:.2f} MB over the second half: {np.round(rss, 2).tolist()}"

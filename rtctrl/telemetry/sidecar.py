@@ -137,6 +137,11 @@ class RingSink:
         return self._records.dropped
 
     @property
+    def consumed(self) -> int:
+        """Records the sidecar has taken from the ring so far."""
+        return self._records.read
+
+    @property
     def events_dropped(self) -> int:
         return self._events.dropped
 
