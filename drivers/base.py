@@ -26,6 +26,7 @@ its own SYNC (real drives cannot be sampled without one).
 """
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from collections import deque
@@ -170,14 +171,17 @@ class DriveSet(ABC):
     def write(self, torque: np.ndarray) -> None:
         """Command torques (n,) N m for the next period (RT-safe); clipped to +-torque_limit.
 
-        Raises :class:`DriveStateError` unless ACTIVE, :class:`DriveError` for a NaN / inf
-        entry (refused before any frame or plant step: clipping would pass NaN through).
+        Raises :class:`DriveStateError` unless ACTIVE, :class:`DriveError` for a NaN entry
+        (refused before any frame or plant step: clipping would pass NaN through; an infinite
+        entry is clipped to the limit like any other).
         """
         if self._state != DriveState.ACTIVE:
             raise DriveStateError(f"write() refused in state {self._state.name}: commands need ACTIVE")
-        np.clip(torque, -self.torque_limit, self.torque_limit, out=self._u)
-        if not np.isfinite(self._u).all():
-            self._u[:] = 0.0
+        u, lim = self._u, self.torque_limit
+        # np.clip's values (NaN passes through) by its two ufuncs: the np.clip wrapper costs twice as much
+        np.minimum(np.maximum(torque, -lim, out=u), lim, out=u)
+        if not math.isfinite(u.dot(u)):       # bounded by n lim^2 once clipped: not finite only for a NaN
+            u[:] = 0.0
             raise DriveError(f"write() refused non-finite torque {np.asarray(torque, float).tolist()} N m")
         self._write(self._u)
 

@@ -25,6 +25,10 @@ from rtctrl.model.disturbance import DisturbanceGenerator
 from rtctrl.model.params import RobotParams
 from sim_hw.settings import PlantConfig
 
+#: steps whose encoder noise and disturbance samples are taken at once (per-step numpy calls on
+#: 4 values cost more than the values)
+_WINDOW = 1024
+
 
 def true_params(robot: Robot, cfg: PlantConfig) -> RobotParams:
     """RobotParams of the simulated robot: the model's with the plant's mismatch applied."""
@@ -70,12 +74,18 @@ class Plant:
         self.k = 0
         self.applied_torque = np.zeros(4)
         self._rng = np.random.default_rng(self.seed)
+        self._window_k0 = -_WINDOW                           # no window of steps drawn yet
         self._draw_noise()
 
     @property
     def t(self) -> float:
         """Simulated time k Ts (s)."""
         return self.k * self.Ts
+
+    @property
+    def position(self) -> tuple[float, float]:
+        """True tool position (px, py) m as floats (no array made)."""
+        return self._x[0], self._x[1]
 
     @property
     def state(self) -> np.ndarray:
@@ -125,21 +135,36 @@ class Plant:
 
     # ------------------------------------------------------------------ sensors
     def _draw_noise(self) -> None:
-        """Independent encoder noise of the current step (drawn every step, so reads are repeatable),
-        and the step's disturbance sample w(k), taken once for the step and every read in it:
-        sigma_a w_a (``_w_a``, m/s^2) and sigma_y w_y (``_w_y`` (2,) m, None without a disturbance)."""
-        s = self.cfg.encoder_noise
-        self._enc_noise = s * self._rng.standard_normal(4) if s > 0 else None
+        """The current step's independent encoder noise (``_enc_noise`` (4,) rad, None without noise)
+        and disturbance sample w(k), taken once for the step and every read in it: sigma_a w_a
+        (``_w_a``, m/s^2) and sigma_y w_y (``_w_y`` (2,) m, None without a disturbance). Rows of the
+        window of steps :meth:`_next_window` prepares; k only ever advances by one (or restarts at 0)."""
         self._legs_k = -1                                      # the sensor geometry is of the previous step
+        j = self.k - self._window_k0
+        if not 0 <= j < _WINDOW:
+            self._next_window()
+            j = 0
+        self._enc_noise = None if self._noise is None else self._noise[j]
+        self._w_a = self._wa[j]
+        self._w_y = None if self._wy is None else self._wy[j]
+
+    def _next_window(self) -> None:
+        """Steps k .. k + _WINDOW - 1 at once: their encoder noise from the step's generator (one
+        draw of the whole window is the same stream as one draw of 4 per step: numpy's generator
+        keeps no state between draws) and their disturbance samples scaled as the step's read
+        uses them (:meth:`~rtctrl.model.disturbance.DisturbanceGenerator.samples`: the same
+        products, elementwise)."""
+        k = self._window_k0 = self.k
+        s = self.cfg.encoder_noise
+        self._noise = s * self._rng.standard_normal((_WINDOW, 4)) if s > 0 else None
         d = self.disturbance
         if d is None:
-            self._w_a: tuple[float, float] = (0.0, 0.0)
-            self._w_y: np.ndarray | None = None
+            self._wa: list[tuple[float, float]] = [(0.0, 0.0)] * _WINDOW
+            self._wy: np.ndarray | None = None
         else:
-            w = d.sample(self.k)
-            sa = d.cfg.sigma_a
-            self._w_a = sa * float(w[0]), sa * float(w[1])
-            self._w_y = d.cfg.sigma_y * w[2:4]
+            w = d.samples(k, _WINDOW)
+            self._wa = list(map(tuple, (d.cfg.sigma_a * w[:, :2]).tolist()))
+            self._wy = d.cfg.sigma_y * w[:, 2:4]
 
     def _geometry(self) -> tuple[np.ndarray, np.ndarray]:
         """(theta (4,), G (4, 2)) of the true robot at the current step: one leg evaluation per step,

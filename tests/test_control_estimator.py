@@ -145,3 +145,38 @@ def test_an_unknown_form_is_refused(plant):
     kf = kalman(plant)
     with pytest.raises(ControlError, match="form"):
         Estimator(kf.H, kf.G, C_POS, form="relative")
+
+
+@pytest.mark.parametrize("form", ["absolute", "deviation"])
+def test_the_compiled_update_is_the_matrix_formula(form):
+    """correct() and predict() (one compiled call each) against eq. (13) in numpy on random gains,
+    models and inputs, and the kernels compiled against the same kernels interpreted (bitwise)."""
+    from rtctrl.control.estimator import correct_kernel, predict_kernel
+
+    rng = np.random.default_rng(11)
+    n, p, m = 4, 2, 4
+    for _ in range(50):
+        H, G, C = rng.normal(size=(n, p)), rng.normal(size=(n, p)), rng.normal(size=(p, n))
+        A, B = rng.normal(size=(n, n)), rng.normal(size=(n, m))
+        x0, y, u, ur = rng.normal(size=n), rng.normal(size=p), rng.normal(size=m), rng.normal(size=m)
+        est = Estimator(H, G, C, form=form)
+        est.reset(x0)
+        est.x_nom[:] = xn = rng.normal(size=n)               # a nominal apart from the estimate
+        nu = y - C @ x0
+        np.testing.assert_allclose(est.correct(y), x0 + G @ nu, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(est.nu, nu, rtol=1e-14, atol=1e-14)
+        est.predict(A, B, u, ur)
+        if form == "absolute":
+            want, want_nom = A @ x0 + B @ u + H @ nu, xn
+        else:
+            want_nom = A @ xn + B @ ur
+            want = want_nom + A @ (x0 - xn) + B @ (u - ur) + H @ nu
+        np.testing.assert_allclose(est.x_pred, want, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(est.x_nom, want_nom, rtol=1e-13, atol=1e-13)
+        # the kernels' source, interpreted: the same floats
+        nu_i, xf_i = np.empty(p), np.empty(n)
+        correct_kernel(C, G, x0, y, nu_i, xf_i)
+        assert nu_i.tolist() == est.nu.tolist() and xf_i.tolist() == est.x_filt.tolist()
+        xp_i, xn_i = x0.copy(), xn.copy()
+        predict_kernel(A, B, H, u, ur, nu_i, xp_i, xn_i, np.empty(n), np.empty(n), form == "deviation")
+        assert xp_i.tolist() == est.x_pred.tolist() and xn_i.tolist() == est.x_nom.tolist()

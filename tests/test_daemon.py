@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 
 from rtctrl import assembly, config
+from timing_fixtures import LIFTED_TIMING
 
 ROOT = Path(__file__).resolve().parents[1]
-# The timing limits are lifted where timing is not the subject: this shared VM stalls for tens of ms
-# at times (the command-age rule itself is tested deterministically on the simulated clock,
-# test_loop_scheduler.py, and with real stalls below).
-LIFTED = ["loop.max_command_age=1.0", "drives.command_timeout=2.0", "loop.gate_seconds=0.2", "loop.allow_degraded=true",
+# The timing limits are lifted where timing is not the subject (timing_fixtures.py); the stall rules
+# themselves are tested with real stalls below.
+LIFTED = [*LIFTED_TIMING,
           "loop.overrun=catch_up",     # every deadline executed: the stepped plants replay exactly
           "controller.anytime=false"]  # the MPC always solves: the same law whatever the machine's load
 SHORT = ["trajectory.t_start=0.1", "trajectory.duration=1.0", "trajectory.t_end=1.3", *LIFTED,

@@ -31,6 +31,7 @@ from rtctrl import config
 from rtctrl.errors import ConfigError, TelemetryError
 
 from telemetry_fixtures import ROOT, free_port, shm_segments, sidecar_of, wait_for
+from timing_fixtures import LIFTED_TIMING
 
 #: the SDK's server speaks ``foxglove.sdk.v1`` (the ``foxglove.websocket.v1`` protocol under a new name;
 #: it refuses a client offering only the old name with HTTP 400): offer both, as the Foxglove app does
@@ -158,8 +159,7 @@ class _Daemon:
     def __init__(self, tmp: Path, *sets: str, duration: float = 60.0) -> None:
         cmd = [sys.executable, "-m", "rtctrl", "run", "--duration", f"{duration:g}", "--record",
                str(tmp / "run.mcap"), "--summary-json", str(tmp / "summary.json")]
-        base = ("controller.kind=computed_torque", "loop.allow_degraded=true", "loop.gate_seconds=0.2",
-                "loop.max_command_age=1.0", f"telemetry.listen=[tcp/127.0.0.1:{free_port()}]")
+        base = ("controller.kind=computed_torque", *LIFTED_TIMING, f"telemetry.listen=[tcp/127.0.0.1:{free_port()}]")
         for s in (*base, *sets):
             cmd += ["--set", s]
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))

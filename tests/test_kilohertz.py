@@ -33,6 +33,7 @@ from rtctrl.assembly import design_needs, load_design
 from rtctrl.control.factory import gains_from_design
 from rtctrl.control.settings import KINDS
 from rtctrl.errors import ConfigError, ControlError
+from timing_fixtures import LIFTED_TIMING
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -101,13 +102,12 @@ def _env() -> dict:
 
 
 def test_daemon_runs_at_1ms_on_the_sim_backend(tmp_path):
-    # timing limits lifted as in test_daemon.py (this shared VM stalls for tens of ms); what is
-    # tested is that the 1 ms configuration designs, builds and runs to its end
+    # timing limits lifted (timing_fixtures.py); what is tested is that the 1 ms configuration
+    # designs, builds and runs to its end
     summary = tmp_path / "s.json"
     cmd = [sys.executable, "-m", "rtctrl", "run", "--set", "loop.period=0.001", "--duration", "2",
            "--summary-json", str(summary)]
-    for s in (f"design.cache_dir={tmp_path}", "loop.max_command_age=1.0", "loop.gate_seconds=0.2",
-              "loop.allow_degraded=true", "recording.enabled=false", "telemetry.enabled=false"):
+    for s in (f"design.cache_dir={tmp_path}", *LIFTED_TIMING, "recording.enabled=false", "telemetry.enabled=false"):
         cmd += ["--set", s]
     done = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr

@@ -25,12 +25,11 @@ import pytest
 
 from rtctrl import __version__, config
 from rtctrl.errors import ConfigError
+from timing_fixtures import LIFTED_TIMING
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ("rtctrl", "drivers", "sim_hw", "config", "pyproject.toml", "README.md", "LICENSE")
 SHIPPED = ("default", "hil-udp", "hil-virtual", "socketcan")
-# timing is not the subject here (test_daemon.py): a loaded shared VM must not fail the start-up gate
-LIFTED = ["loop.allow_degraded=true", "loop.max_command_age=1.0", "drives.command_timeout=2.0"]
 
 
 def _free_port() -> int:
@@ -123,7 +122,7 @@ def test_show_default_then_run_it_from_an_unrelated_folder(installed, tmp_path):
     assert proc.stdout == (ROOT / "config" / "default.yaml").read_text()
     port = _free_port()              # 7447 may be held by a parallel test run
     run = _rtctrl(installed, tmp_path, "run", "--config", "mine.yaml", "--duration", "3",
-                  "--set", f"telemetry.listen=[tcp/127.0.0.1:{port}]", *[f"--set={s}" for s in LIFTED])
+                  "--set", f"telemetry.listen=[tcp/127.0.0.1:{port}]", *[f"--set={s}" for s in LIFTED_TIMING])
     assert run.returncode == 0, run.stderr
     assert "rtctrl run: completed after" in run.stdout and "tracking RMS" in run.stdout
 
@@ -131,7 +130,7 @@ def test_show_default_then_run_it_from_an_unrelated_folder(installed, tmp_path):
 def test_run_a_shipped_config_by_name(installed, tmp_path):
     run = _rtctrl(installed, tmp_path, "run", "--config", "hil-virtual", "--duration", "2",
                   "--set", "telemetry.enabled=false", "--set", "recording.enabled=false",
-                  *[f"--set={s}" for s in LIFTED])
+                  *[f"--set={s}" for s in LIFTED_TIMING])
     assert run.returncode == 0, run.stderr
     assert "drives configured (canopen402)" in run.stdout and "rtctrl run: completed after" in run.stdout
 

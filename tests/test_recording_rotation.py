@@ -367,3 +367,18 @@ def test_only_the_cycles_time_rotates(tmp_path):
     assert counts == [500, 500, 500]                          # 1 s of 2 ms cycles each
     first = read_recording(r.files[0])
     assert len(first.events) == 40 and len(first.status) == 1
+
+
+def test_a_scene_sent_to_the_sidecar_arrives_with_its_fk_compiled():
+    """The sidecar gets the scene pickled (the model's kernels left out: numba would recompile a pickled
+    dispatcher). On arrival it makes one FK, so the kernel is compiled or loaded before the sidecar's loop
+    starts, not at its first scene frame (seconds under load: the sidecar's heartbeat stopped and it was
+    restarted as hung, over and over)."""
+    import pickle
+
+    fresh = SceneGeometry(Kinematics(), Reference().path_points(), KIN.params.workspace_half)
+    assert fresh.kinematics._fk is None                       # built: nothing compiled yet
+    arrived = pickle.loads(pickle.dumps(fresh))
+    assert arrived.kinematics._fk is not None
+    theta = KIN.ik(np.array([0.01, -0.02]))
+    assert arrived.kinematics.fk(theta).tolist() == KIN.fk(theta).tolist()

@@ -96,11 +96,7 @@ def test_integrator_is_the_python_rk4_of_terms_and_acceleration_bitwise():
             # with a disturbance: the reference plant then forms f_ext = M(p) (sx, sy) (set per trial)
             ref = ReferencePlant(robot, plant_cfg, 0.002, assembly.disturbance_generator(cfg, 0.002))
             step = fast.true.integrator()
-            legs = np.array(fast.true._legs)
-            c = np.array([getattr(fast.true, k) for k in ("l1", "l2", "i_a", "i_b", "h", "b")] +
-                         [fast.true.f_c / fast.true.eps_c, fast.true.eps_c, 1.0 if fast.true.f_c > 0 else 0.0,
-                          fast.true._ik_c0, fast.true._ik_c1, fast.true.params.sin_beta_min, fast.true.m_p,
-                          fast.true._ia_l2, fast.true._ib_l1])
+            legs, c = fast.true._kernel_legs, fast.true._kernel_c
             for trial in range(100):
                 p = rng.uniform(-0.06, 0.06, 2)
                 v = rng.uniform(-0.5, 0.5, 2) if trial % 10 else np.array([1e-9, -1e-9])

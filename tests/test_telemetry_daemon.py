@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from timing_fixtures import LIFTED_TIMING
 
 #: machine-wide state (/dev/shm segments, loopback daemons) or load-sensitive: the serial phase of the
 #: suite (pyproject.toml markers), never beside another test file
@@ -69,8 +70,7 @@ def test_daemon_streams_answers_and_obeys_stop(tmp_path):
     record = tmp_path / "run.mcap"
     # the motion starts late: the robot rests at the trajectory's start while the commands run
     sets = ["trajectory.t_start=10", "trajectory.duration=10", "trajectory.t_end=25",
-            "controller.kind=computed_torque", "loop.max_command_age=1.0", "loop.gate_seconds=0.2",
-            "loop.allow_degraded=true",
+            "controller.kind=computed_torque", *LIFTED_TIMING,
             "telemetry.name=robo1", f"telemetry.listen=[tcp/127.0.0.1:{daemon_port}]",
             f"telemetry.connect=[tcp/127.0.0.1:{sub_port}]", "telemetry.commands=true",
             "telemetry.status_period=0.2",

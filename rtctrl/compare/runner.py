@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -142,15 +143,15 @@ class _TruthSink:
         self.buf = np.empty((capacity, 2))
         self.t = np.empty(capacity)
         self.n = 0
-        self._last = np.full(2, np.nan)
-        self._last_t = np.nan
+        self._last = (math.nan, math.nan)
+        self._last_t = math.nan
 
     def attach(self, plant: Plant) -> Plant:
         """Wrap ``plant.encoder_angles`` to note the true position at each read; returns the plant."""
         sample = plant.encoder_angles
 
         def encoder_angles() -> np.ndarray:
-            self._last = plant.state[:2]
+            self._last = plant.position                 # floats: no array per read
             self._last_t = plant.t
             return sample()
 
@@ -159,10 +160,11 @@ class _TruthSink:
         return plant
 
     def push(self, rec: np.void) -> None:
-        if self.n < self.buf.shape[0]:
-            self.buf[self.n] = self._last
-            self.t[self.n] = self._last_t
-            self.n += 1
+        n = self.n
+        if n < self.buf.shape[0]:
+            self.buf[n, 0], self.buf[n, 1] = self._last   # two item stores: cheaper than a row from a tuple
+            self.t[n] = self._last_t
+            self.n = n + 1
         else:
             self.dropped += 1
 

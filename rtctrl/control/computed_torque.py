@@ -22,6 +22,8 @@ from rtctrl.model import Robot
 from rtctrl.model.kinematics import solve_sym2
 from rtctrl.model.trajectory import Reference
 
+_NO_SOLVER = int(SolverStatus.NONE)
+
 
 def computed_torque(robot: Robot, x: np.ndarray, p_d: np.ndarray, v_d: np.ndarray, a_d: np.ndarray,
                     kp: float, kd: float) -> np.ndarray:
@@ -30,10 +32,22 @@ def computed_torque(robot: Robot, x: np.ndarray, p_d: np.ndarray, v_d: np.ndarra
     p_d, v_d, a_d (2,): desired position (m), velocity (m/s), acceleration
     (m/s^2); kp (1/s^2), kd (1/s): PD gains on the tool error. RT-safe.
     """
-    px, py, vx, vy = float(x[0]), float(x[1]), float(x[2]), float(x[3])
+    u = np.empty(4)
+    computed_torque_into(robot, float(x[0]), float(x[1]), float(x[2]), float(x[3]),
+                         (float(p_d[0]), float(p_d[1]), float(v_d[0]), float(v_d[1]), float(a_d[0]), float(a_d[1])),
+                         kp, kd, u)
+    return u
+
+
+def computed_torque_into(robot: Robot, px: float, py: float, vx: float, vy: float, ref: tuple[float, ...],
+                         kp: float, kd: float, out: np.ndarray) -> None:
+    """:func:`computed_torque` of the state (px, py, vx, vy) and the reference ``ref`` = (p_x, p_y,
+    v_x, v_y, a_x, a_y) (:meth:`~rtctrl.model.trajectory.Reference.sample_floats`) into ``out`` (4,),
+    as floats: one model evaluation (:meth:`~rtctrl.model.dynamics.Dynamics.terms`), no array made.
+    RT-safe."""
     mxx, mxy, myy, dxx, dxy, dyx, dyy, g = robot.terms(px, py, vx, vy)
-    ax = float(a_d[0]) + kd * (float(v_d[0]) - vx) + kp * (float(p_d[0]) - px)
-    ay = float(a_d[1]) + kd * (float(v_d[1]) - vy) + kp * (float(p_d[1]) - py)
+    ax = ref[4] + kd * (ref[2] - vx) + kp * (ref[0] - px)
+    ay = ref[5] + kd * (ref[3] - vy) + kp * (ref[1] - py)
     fx = mxx * ax + mxy * ay + dxx * vx + dxy * vy
     fy = mxy * ax + myy * ay + dyx * vx + dyy * vy
     # (G^T G)^{-1} F, then u_i = g_i . lambda
@@ -41,7 +55,10 @@ def computed_torque(robot: Robot, x: np.ndarray, p_d: np.ndarray, v_d: np.ndarra
     sxy = g[0] * g[1] + g[2] * g[3] + g[4] * g[5] + g[6] * g[7]
     syy = g[1] * g[1] + g[3] * g[3] + g[5] * g[5] + g[7] * g[7]
     lx, ly = solve_sym2(sxx, sxy, syy, fx, fy)
-    return np.array([g[0] * lx + g[1] * ly, g[2] * lx + g[3] * ly, g[4] * lx + g[5] * ly, g[6] * lx + g[7] * ly])
+    out[0] = g[0] * lx + g[1] * ly
+    out[1] = g[2] * lx + g[3] * ly
+    out[2] = g[4] * lx + g[5] * ly
+    out[3] = g[6] * lx + g[7] * ly
 
 
 class ComputedTorqueController(Controller):
@@ -63,6 +80,12 @@ class ComputedTorqueController(Controller):
         self.kp, self.kd = float(kp), float(kd)
         self.u_max = float(robot.params.u_max if u_max is None else u_max)
         self._x = np.zeros(4)
+        self._p, self._v = self._x[:2], self._x[2:]     # views of the estimate, made once
+        self._u = np.zeros(4)
+        #: the record last written and its array fields' views (y, xhat, r, u_r, u_a, u): the loop passes
+        #: one reused record, and a store into a view costs a fraction of rec[name] = ...
+        self._rec: Any = None
+        self._fields: tuple[np.ndarray, ...] = ()
 
     def reset(self, theta0: np.ndarray, t0: float) -> None:
         """Start from the drive angles theta0 (4,) rad (at rest).
@@ -73,20 +96,25 @@ class ComputedTorqueController(Controller):
         self._x[2:] = 0.0
 
     def update(self, k: int, fb: Any, rec: Any) -> np.ndarray:
-        """One cycle: FK + LS velocity, computed torque, limiting. RT-safe."""
-        x = self._x
-        x[:2] = self.robot.fk(fb.angle)
-        x[2:] = self.robot.tool_velocity(x[:2], fb.velocity)
-        p_d, v_d, a_d = self.reference.sample(k * self.Ts)
-        u = computed_torque(self.robot, x, p_d, v_d, a_d, self.kp, self.kd)
+        """One cycle: FK + LS velocity, computed torque, limiting. RT-safe (the first cycle with a
+        new record makes its field views)."""
+        robot, x, u = self.robot, self._x, self._u
+        robot.fk_into(fb.angle, self._p)
+        robot.tool_velocity_into(self._p, fb.velocity, self._v)
+        ref = self.reference.sample_floats(k * self.Ts)
+        px, py, vx, vy = x.tolist()
+        computed_torque_into(robot, px, py, vx, vy, ref, self.kp, self.kd, u)
         saturate(u, self.u_max)
         if rec is not None:
-            rec["y"] = x[:2]
-            rec["xhat"] = x
-            rec["r"] = p_d
-            rec["u_r"] = u
-            rec["u_a"] = 0.0
-            rec["u"] = u
-            rec["solver_status"] = int(SolverStatus.NONE)
+            if rec is not self._rec:
+                self._rec, self._fields = rec, (rec["y"], rec["xhat"], rec["r"], rec["u_r"], rec["u_a"], rec["u"])
+            y, xhat, r, u_r, u_a, u_rec = self._fields
+            y[0], y[1] = px, py
+            xhat[:] = x
+            r[0], r[1] = ref[0], ref[1]
+            u_r[:] = u
+            u_a[:] = 0.0
+            u_rec[:] = u
+            rec["solver_status"] = _NO_SOLVER
             rec["sqrt_j"] = 0.0
         return u

@@ -10,12 +10,18 @@ Every controller runs the same cycle (:meth:`EstimatingController.update`)::
     estimator.predict(A_k, B_k, u_k, u_r,k)            x̂_{k+1|k}
 
 and writes y, xhat (= x̂_{k|k}), r (= r_k), u_r, u_a, u, solver_status, sqrt_j into the
-cycle record. :meth:`update` is RT-safe (preallocated arrays; numpy/LAPACK and the MPC's compiled
-Riccati kernel, compiled or loaded when the controller is made, before its first cycle). Whether
-the estimate stays plausible is judged by the loop's supervisor from the record (y, xhat).
+cycle record. :meth:`update` is RT-safe (preallocated arrays; numpy/LAPACK and the compiled
+kernels (the MPC's Riccati recursion, :func:`keep_plan`), compiled or loaded when the controller
+is made, before its first cycle). Whether the estimate stays plausible is judged by the loop's
+supervisor from the record (y, xhat).
+
+Why so few numpy calls per cycle: on length-4 arrays a numpy call costs ~1-6 µs of Python and
+dispatch, about what the compiled kernels of the cycle cost; scalars are checked in plain float
+math and the record's fields are written through views bound once per record.
 """
 from __future__ import annotations
 
+import math
 from abc import abstractmethod
 from typing import Any
 
@@ -66,6 +72,8 @@ class EstimatingController(Controller):
         #: reference index does: it stands still while the trajectory is held)
         self.periods = 0
         self._x0 = np.zeros(n)
+        self._rec: Any = None               # the record the views below write into
+        self._views: tuple[np.ndarray, ...] = ()
 
     def reset(self, theta0: np.ndarray, t0: float) -> None:
         """Estimate at rest at FK(theta0); clears the law's state. Not RT."""
@@ -93,15 +101,26 @@ class EstimatingController(Controller):
         self._law(x, y)
         est.predict(self.A, self.B, self.u, self.u_r)
         if rec is not None:
-            rec["y"] = y
-            rec["xhat"] = x
-            rec["r"] = self.R[0]
-            rec["u_r"] = self.u_r
-            rec["u_a"] = self.u_a
-            rec["u"] = self.u
-            rec["solver_status"] = self.status
-            rec["sqrt_j"] = self.sqrt_j
+            if rec is not self._rec:
+                self._bind(rec)
+            v_y, v_x, v_r, v_ur, v_ua, v_u, v_status, v_sj = self._views
+            v_y[...] = y
+            v_x[...] = x
+            v_r[...] = self.R[0]
+            v_ur[...] = self.u_r
+            v_ua[...] = self.u_a
+            v_u[...] = self.u
+            v_status[...] = self.status
+            v_sj[...] = self.sqrt_j
         return self.u
+
+    def _bind(self, rec: Any) -> None:
+        """Views of the fields update() writes in the cycle record ``rec`` (a structured scalar of
+        :data:`~rtctrl.record.CYCLE_DTYPE`). The loop passes the same record every cycle, so this runs
+        once (about what the eight stores by name cost); a store into a view costs a third of one by name."""
+        fields = np.asarray(rec)                               # 0-d, sharing the record's memory
+        self._rec = rec
+        self._views = tuple(fields[f] for f in ("y", "xhat", "r", "u_r", "u_a", "u", "solver_status", "sqrt_j"))
 
     def elapse(self, periods: int) -> None:
         """Predict the estimate through ``periods`` skipped periods with the held command u_k
@@ -167,6 +186,11 @@ class AnytimeSolve:
         self._w = np.zeros(n)
         self._k0 = 0                        # deadline index of the plan's first move
         self._j = -1                        # index of _xp in the plan; -1: no plan
+        if fallback is not None:            # compiled (or loaded) now, never inside a cycle
+            from rtctrl.jit import compiled
+
+            self._keep = compiled(keep_plan, np.zeros(m), np.zeros(m), 1.0, np.zeros((n, n)), np.zeros((n, m)),
+                                  np.zeros(n), np.zeros(m), np.zeros((n, n)), np.zeros((n, m)), np.zeros(n))
 
     def reset(self) -> None:
         """Forget the plan and the measured durations. Not RT."""
@@ -187,15 +211,11 @@ class AnytimeSolve:
     def remember(self, k: int, x: np.ndarray, A: np.ndarray, B: np.ndarray, U: np.ndarray,
                  first: np.ndarray, u_max: float) -> None:
         """Keep the plan U (Nm,) solved at period ``k`` from x̂ (n,) with (A, B), as applied: its
-        first move is ``first`` (m,) (the limited one), the later ones clipped to ±u_max. RT-safe."""
+        first move is ``first`` (m,) (the limited one), the later ones clipped to ±u_max
+        (:func:`keep_plan`). RT-safe; the arrays C-contiguous float64 (the kernel's layout)."""
         if self.fallback is None:
             return
-        np.minimum(U, u_max, out=self._U)                    # = np.clip, without its Python wrapper
-        np.maximum(self._U, -u_max, out=self._U)
-        self._U[:self.m] = first
-        np.copyto(self._A, A)
-        np.copyto(self._B, B)
-        np.copyto(self._xp, x)
+        self._keep(U, first, u_max, A, B, x, self._U, self._A, self._B, self._xp)
         self._k0, self._j = k, 0
 
     def follow(self, k: int, x: np.ndarray, r: np.ndarray, out: np.ndarray) -> None:
@@ -215,6 +235,36 @@ class AnytimeSolve:
         np.subtract(x, self._xp, out=self._t)
         np.matmul(law.K_x, self._t, out=out)
         out += moves[j]
+
+
+def keep_plan(U: np.ndarray, first: np.ndarray, u_max: float, A: np.ndarray, B: np.ndarray, x: np.ndarray,
+              U_keep: np.ndarray, A_keep: np.ndarray, B_keep: np.ndarray, x_keep: np.ndarray) -> None:
+    """The plan as applied into the keep buffers: U_keep (Nm,) = U (Nm,) clipped to ±u_max, its first
+    m entries = ``first`` (m,); A_keep, B_keep, x_keep = copies of A (n,n), B (n,m), x̂ (n,). Compiled
+    by :class:`AnytimeSolve` (one call for what were six numpy calls on small arrays). ValueError on
+    mismatched shapes (compiled without bounds checks: it must not write past a buffer). Scalar loops
+    only: numba compiles them in a fraction of the time of array slice assignments."""
+    m = first.shape[0]
+    n, mb = B.shape
+    if (U.shape[0] != U_keep.shape[0] or U.shape[0] < m or A.shape[0] != n or A.shape[1] != n
+            or A_keep.shape[0] != n or A_keep.shape[1] != n or B_keep.shape[0] != n or B_keep.shape[1] != mb
+            or x.shape[0] != n or x_keep.shape[0] != n):
+        raise ValueError("keep_plan: mismatched shapes (U and U_keep (Nm,), Nm >= m; A, B, x as their keep buffers)")
+    for i in range(m):
+        U_keep[i] = first[i]
+    for i in range(m, U.shape[0]):                            # the order of np.minimum, then np.maximum
+        v = U[i]
+        if v > u_max:
+            v = u_max
+        if v < -u_max:
+            v = -u_max
+        U_keep[i] = v
+    for i in range(n):
+        for j in range(n):
+            A_keep[i, j] = A[i, j]
+        for j in range(mb):
+            B_keep[i, j] = B[i, j]
+        x_keep[i] = x[i]
 
 
 class MpcController(EstimatingController):
@@ -263,9 +313,10 @@ def _solve_into(ctl: Any, x: np.ndarray, u: np.ndarray, offset: np.ndarray | Non
     try:
         pb.build(ctl.A, ctl.B)
         U, sj = pb.solve(x, ctl.R)
-        if anytime.fallback is not None and not (np.isfinite(sj) and np.isfinite(U[:4]).all()):
+        first = U[:4]
+        if anytime.fallback is not None and not (math.isfinite(sj) and all(map(math.isfinite, first.tolist()))):
             return False
-        u[:] = U[:4]
+        u[...] = first
         ctl.status, ctl.sqrt_j = ctl.limiter.limit(pb, u, offset, sj)
     except (np.linalg.LinAlgError, ControlError):        # a failed solve: the fallback's case
         if anytime.fallback is None:

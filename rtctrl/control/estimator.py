@@ -26,10 +26,9 @@ nominal x* runs open loop (the disturbance is not in it) and drifted 20 mm from 
 in a long daemon run the deviation form's linearisation point would wander off the robot (and
 out of the workspace), while the absolute form evaluates the model where the robot is.
 
-Default gains ``kalman`` (``controller.estimator``; same run): the Kalman filter, the a = 0
-anisotropic estimator matched to the white disturbance, gives 0.090 mm estimation RMS and
-0.0157 N m RMS torque increments; the a = 0.5 anisotropic filter (``design``) 0.138 mm and
-0.0695 N m (4.4x the chatter, spec §10 saw 1.7-6x) at the same tracking error.
+Gains (``controller.estimator``): ``auto``, the default, takes the anisotropic filter of the
+design's level a when a > 0 and the Kalman filter (the a = 0 member) at a = 0; measured
+trade-off (tracking against torque increments) in docs/comparison.md.
 
 Whether the estimate is still plausible is the safety supervisor's one divergence rule
 (:mod:`rtctrl.loop.supervisor`, keys ``loop.divergence_*``), applied to the cycle record.
@@ -47,12 +46,16 @@ class Estimator:
     """Predictor/filter of eq. (13) with constant gains H (n,p), G (n,p), C (p,n).
 
     The caller evaluates the model: :meth:`correct` with y, then A_k, B_k at
-    :attr:`linearisation_point` (x̂_{k|k} or x*_k), then :meth:`predict`. RT-safe.
+    :attr:`linearisation_point` (x̂_{k|k} or x*_k), then :meth:`predict`. Each is one compiled
+    call (:func:`correct_kernel`, :func:`predict_kernel`; compiled, or loaded from numba's
+    cache, at construction). RT-safe.
     """
 
     def __init__(self, H: np.ndarray, G: np.ndarray, C: np.ndarray, *, form: str = "absolute") -> None:
         if form not in FORMS:
             raise ControlError(f"unknown estimator form {form!r} (known: {', '.join(FORMS)})")
+        from rtctrl.jit import compiled
+
         self.C = np.array(C, dtype=float)
         p, n = self.C.shape
         self.H = np.array(H, dtype=float).reshape(n, p)
@@ -65,7 +68,10 @@ class Estimator:
         self.nu = np.zeros(p)          # innovation ν_k
         self._t = np.zeros(n)
         self._w = np.zeros(n)
-        self._du = None
+        self._deviation = form == "deviation"
+        self._correct = compiled(correct_kernel, self.C, self.G, self._t, self.nu, self.nu.copy(), self._w)
+        self._predict = compiled(predict_kernel, np.zeros((n, n)), np.zeros((n, n)), self.H, np.zeros(n),
+                                 np.zeros(n), self.nu, self._t, self._w, self._w.copy(), self._w.copy(), False)
 
     def reset(self, x0: np.ndarray) -> None:
         """Start from x̂_{0|-1} = x*_0 = x0 (n,)."""
@@ -81,10 +87,7 @@ class Estimator:
 
     def correct(self, y: np.ndarray) -> np.ndarray:
         """Measurement update with y_k (p,); returns x̂_{k|k} (a view). RT-safe."""
-        np.matmul(self.C, self.x_pred, out=self.nu)
-        np.subtract(y, self.nu, out=self.nu)
-        np.matmul(self.G, self.nu, out=self.x_filt)
-        self.x_filt += self.x_pred
+        self._correct(self.C, self.G, self.x_pred, y, self.nu, self.x_filt)
         return self.x_filt
 
     def predict(self, A: np.ndarray, B: np.ndarray, u: np.ndarray, u_r: np.ndarray | None = None) -> None:
@@ -92,17 +95,52 @@ class Estimator:
 
         ``u_r`` matters only in deviation form (x* is propagated under it; None = u). RT-safe.
         """
-        t, w = self._t, self._w
-        if self.form == "absolute":
-            np.matmul(A, self.x_pred, out=t)
-            t += np.matmul(B, u, out=w)                        # preallocated: no temporaries per cycle
-        else:
-            ur = u if u_r is None else u_r
-            dx = self.x_pred - self.x_nom                     # δx̂_{k|k-1}
-            nom = A @ self.x_nom + B @ ur                     # x*_{k+1}
-            np.matmul(A, dx, out=t)
-            t += B @ (u - ur)                                 # δx̂ driven by u_a = u − u_r
-            t += nom
-            self.x_nom[:] = nom
-        t += np.matmul(self.H, self.nu, out=w)
-        self.x_pred[:] = t
+        self._predict(A, B, self.H, u, u if u_r is None else u_r, self.nu, self.x_pred, self.x_nom, self._t,
+                      self._w, self._deviation)
+
+
+def correct_kernel(C: np.ndarray, G: np.ndarray, x_pred: np.ndarray, y: np.ndarray, nu: np.ndarray,
+                   x_filt: np.ndarray) -> None:
+    """ν = y − C x̂_{k|k-1} into ``nu`` (p,), x̂_{k|k} = x̂_{k|k-1} + G ν into ``x_filt`` (n,);
+    C (p, n), G (n, p). Compiled by :class:`Estimator`."""
+    p, n = C.shape
+    for i in range(p):
+        s = 0.0
+        for j in range(n):
+            s += C[i, j] * x_pred[j]
+        nu[i] = y[i] - s
+    for i in range(n):
+        s = 0.0
+        for j in range(p):
+            s += G[i, j] * nu[j]
+        x_filt[i] = s + x_pred[i]
+
+
+def predict_kernel(A: np.ndarray, B: np.ndarray, H: np.ndarray, u: np.ndarray, u_r: np.ndarray, nu: np.ndarray,
+                   x_pred: np.ndarray, x_nom: np.ndarray, t: np.ndarray, w: np.ndarray, deviation: bool) -> None:
+    """The time update of eq. (13) in place; A (n, n), B (n, m), H (n, p), u, u_r (m,), ν (p,);
+    ``t``, ``w`` (n,) work arrays. Absolute form: x̂⁺ = A x̂ + B u + H ν. Deviation form: x*⁺ = A x* +
+    B u_r into ``x_nom``, x̂⁺ = x*⁺ + A (x̂ − x*) + B (u − u_r) + H ν. Compiled by :class:`Estimator`."""
+    n, m = B.shape
+    p = nu.shape[0]
+    for i in range(n):
+        s = 0.0                                               # the new state, or the new deviation
+        for j in range(n):
+            s += A[i, j] * (x_pred[j] - x_nom[j] if deviation else x_pred[j])
+        for j in range(m):
+            s += B[i, j] * (u[j] - u_r[j] if deviation else u[j])
+        if deviation:
+            nom = 0.0
+            for j in range(n):
+                nom += A[i, j] * x_nom[j]
+            for j in range(m):
+                nom += B[i, j] * u_r[j]
+            w[i] = nom
+            s += nom
+        for j in range(p):
+            s += H[i, j] * nu[j]
+        t[i] = s
+    for i in range(n):
+        x_pred[i] = t[i]
+        if deviation:
+            x_nom[i] = w[i]

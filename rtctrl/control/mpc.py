@@ -418,8 +418,8 @@ class MpcProblem:
 
     def build(self, A: np.ndarray, B: np.ndarray) -> None:
         """Prediction matrices (and, for cholesky, the factored H) for this cycle's (A_k, B_k). RT-safe."""
-        np.copyto(self._A, A)
-        np.copyto(self._B, B)
+        self._A[...] = A                                      # not np.copyto: half its cost on small arrays
+        self._B[...] = B
         self._ne_built = self._ne_grad = False
         if self._ric is not None:                             # all of it in solve(): one kernel
             return
@@ -442,8 +442,8 @@ class MpcProblem:
             self.sqrt_j = self._ne.solve(x, R, self.U)
             self._ne_grad = True
             return self.U, self.sqrt_j
-        np.copyto(self._x, x)                                 # for qp_data()
-        np.copyto(self._R, R)
+        self._x[...] = x                                      # for qp_data()
+        self._R[...] = R
         if self._ric is not None:                             # C-contiguous copies: the kernel's layout
             self.sqrt_j = self._ric.solve(self._A, self._B, self._x, self._R, self.U)
             return self.U, self.sqrt_j

@@ -31,6 +31,7 @@ cache, when the first :class:`RiccatiProblem` is made (before the first cycle, s
 """
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -256,4 +257,4 @@ class RiccatiProblem:
         if J < 0.0:                                           # NaN passes: the caller checks U, sqrt(J)
             raise ControlError("MPC Riccati recursion: H_uu not positive definite or not finite (a non-finite "
                                "model A, B, or q_u = 0 where B does not act on the outputs)")
-        return float(np.sqrt(J))
+        return math.sqrt(J)                                   # = float(np.sqrt(J)) (IEEE sqrt), NaN included

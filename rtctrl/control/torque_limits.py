@@ -32,6 +32,7 @@ from rtctrl.record import SolverStatus
 
 STRATEGIES = ("box", "saturate")
 LIMITS = ("first_move", "horizon")
+_OPTIMAL = int(SolverStatus.OPTIMAL)       # once: int() of the IntEnum member is a call per cycle
 
 
 def saturate(u: np.ndarray, u_max: float) -> float:
@@ -137,13 +138,13 @@ class TorqueLimiter:
         else:
             np.abs(U, out=t)
         if t.max() <= lim:
-            return int(SolverStatus.OPTIMAL), sqrt_j
+            return _OPTIMAL, sqrt_j
         H, g, bb = problem.qp_data()
         fval = qp.solve(H, g, U)
         if fval is None:
             return self.limit_first_move(problem, u, offset, sqrt_j)
         u[:] = U[:m]
-        return int(SolverStatus.OPTIMAL), float(np.sqrt(max(2.0 * fval + bb, 0.0)))
+        return _OPTIMAL, float(np.sqrt(max(2.0 * fval + bb, 0.0)))
 
     def limit_first_move(self, problem: MpcProblem, u: np.ndarray, offset: np.ndarray | None,
                          sqrt_j: float) -> tuple[int, float]:
@@ -154,16 +155,16 @@ class TorqueLimiter:
         Returns (SolverStatus code, sqrt(J) at the returned move).
         """
         lim = self.u_max
-        if offset is None:
+        if offset is None:                  # the checks in float math: 4 floats, cheaper than numpy here
             if max(map(abs, u.tolist())) <= lim:
-                return int(SolverStatus.OPTIMAL), sqrt_j
+                return _OPTIMAL, sqrt_j
             lb = np.full(u.shape[0], -lim)
             ub = np.full(u.shape[0], lim)
         else:
+            if all(-lim - o <= v <= lim - o for v, o in zip(u.tolist(), offset.tolist())):
+                return _OPTIMAL, sqrt_j
             lb = -lim - offset
             ub = lim - offset
-            if bool(np.all(u >= lb)) and bool(np.all(u <= ub)):
-                return int(SolverStatus.OPTIMAL), sqrt_j
         u_star = u.copy()
         if self.strategy == "box":
             S = problem.first_move_hessian()
@@ -171,7 +172,7 @@ class TorqueLimiter:
             if ok:
                 u[:] = v
                 d = v - u_star
-                return int(SolverStatus.OPTIMAL), float(np.sqrt(sqrt_j ** 2 + float(d @ S @ d)))
+                return _OPTIMAL, float(np.sqrt(sqrt_j ** 2 + float(d @ S @ d)))
         if offset is None:
             saturate(u, lim)
         else:                       # keep the direction of the total u + offset

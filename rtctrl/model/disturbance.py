@@ -276,14 +276,17 @@ class DisturbanceGenerator:
             return self._zero.copy()
         return self.envelope(k * self.Ts) * self._block(k // _BLOCK)[k % _BLOCK]
 
-    def all(self, n: int) -> np.ndarray:
-        """w_0..w_{n-1} as an (n, 4) array (from a fresh run of the sequence; offline)."""
-        out = np.zeros((n, 4))
+    def samples(self, k0: int, n: int) -> np.ndarray:
+        """w_k0..w_{k0+n-1} as a new (n, 4) array: the values of :meth:`sample` (the same products,
+        elementwise), for a consumer that takes many at once. Not RT-safe (allocates)."""
+        out = np.zeros((max(n, 0), 4))
         if not self.cfg.enabled or n <= 0:
             return out
-        fresh = DisturbanceGenerator(self.cfg, self.Ts, self.seed, self.shaping)
-        for b in range((n - 1) // _BLOCK + 1):
-            lo = b * _BLOCK
-            hi = min(n, lo + _BLOCK)
-            out[lo:hi] = fresh._block(b)[: hi - lo]
-        return np.asarray(self.envelope(np.arange(n) * self.Ts))[:, None] * out
+        for b in range(k0 // _BLOCK, (k0 + n - 1) // _BLOCK + 1):
+            lo, hi = max(k0, b * _BLOCK), min(k0 + n, (b + 1) * _BLOCK)
+            out[lo - k0:hi - k0] = self._block(b)[lo - b * _BLOCK:hi - b * _BLOCK]
+        return np.asarray(self.envelope(np.arange(k0, k0 + n) * self.Ts))[:, None] * out
+
+    def all(self, n: int) -> np.ndarray:
+        """w_0..w_{n-1} as an (n, 4) array (from a fresh run of the sequence; offline)."""
+        return DisturbanceGenerator(self.cfg, self.Ts, self.seed, self.shaping).samples(0, n)

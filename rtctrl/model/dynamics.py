@@ -63,14 +63,14 @@ class Dynamics(Kinematics):
         self.i_a, self.i_b, self.h = float(p.i_a), float(p.i_b), float(p.h)
         self.m_p = float(p.m_p)
         self.b, self.f_c, self.eps_c = float(p.b), float(p.f_c), float(p.eps_c)
-        #: constant products of :func:`rk4_zoh` (i_a l2 and i_b l1, rounded as :meth:`terms` forms them)
-        self._ia_l2, self._ib_l1 = self.i_a * self.l2, self.i_b * self.l1
-        #: the kernels' model: legs (4, 4) (A_x, A_y, sigma, theta_home), constants (:data:`_KERNEL_CONSTANTS`)
-        self._kernel_legs = np.array(self._legs, dtype=float)
+        #: the constants of terms_kernel / rk4_zoh (:data:`_KERNEL_CONSTANTS`); their legs: ``_kernel_legs``
         self._kernel_c = np.array([self.l1, self.l2, self.i_a, self.i_b, self.h, self.b, self.f_c / self.eps_c,
                                    self.eps_c, 1.0 if self.f_c > 0.0 else 0.0, self._ik_c0, self._ik_c1,
-                                   self.params.sin_beta_min, self.m_p, self._ia_l2, self._ib_l1])
+                                   self.params.sin_beta_min, self.m_p])
         self._terms: Callable[..., tuple] | None = None     # terms_kernel, compiled at the first terms()
+
+    #: attributes holding compiled kernels, left out of a pickle (:meth:`Kinematics.__getstate__`)
+    _COMPILED_ATTRS = Kinematics._COMPILED_ATTRS + ("_terms",)
 
     # ------------------------------------------------------------------ reference path
     def joint_velocities(self, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -148,7 +148,8 @@ class Dynamics(Kinematics):
         legs, c = self._kernel_legs, self._kernel_c
         bad = np.zeros(2)
         x0 = np.array([0.5 * (legs[0, 0] + legs[2, 0]), 0.5 * (legs[0, 1] + legs[2, 1]), 0.0, 0.0])
-        kernel = compiled(rk4_zoh, x0, np.zeros(4), 0.0, 0.0, 1, 1e-3, legs, c, bad, np.zeros(4), np.zeros((4, 2)))
+        kernel = compiled(rk4_zoh, x0, np.zeros(4), 0.0, 0.0, 1, 1e-3, legs, c, bad, np.zeros(4), np.zeros((4, 2)),
+                          calls=(terms_kernel,))
 
         def step(x: np.ndarray, u: np.ndarray, sx: float, sy: float, n: int, h: float, theta: np.ndarray,
                  G: np.ndarray) -> bool:
@@ -236,66 +237,29 @@ def rk4_zoh(x: np.ndarray, u: np.ndarray, sx: float, sy: float, n: int, h: float
 
     ``u`` (4,) N m (already saturated), f_ext = M(p_0) (sx, sy) (the acceleration disturbance
     scaled by the mass matrix at the period's start, held), ``legs`` (4, 4) (A_x, A_y, sigma,
-    theta_home) and ``c`` (:data:`_KERNEL_CONSTANTS`) the model's constants. Every RK4 stage is the arithmetic
-    of :meth:`Dynamics.terms` then :meth:`Dynamics.acceleration`, operation for operation and in
-    their order (bitwise their results: tested, compiled and interpreted). At the new state it
+    theta_home) and ``c`` (:data:`_KERNEL_CONSTANTS`) the model's constants. Every RK4 stage is
+    :func:`terms_kernel` (:meth:`Dynamics.terms`) then the arithmetic of
+    :meth:`Dynamics.acceleration`, operation for operation (bitwise its results: tested,
+    compiled and interpreted). At the new state it
     also forms the sensor geometry, the drive angles into ``theta`` (4,) and the drive Jacobian
     into ``G`` (4, 2), as :meth:`~rtctrl.model.kinematics.Kinematics.sensors_into` does (bitwise).
     Returns 0; 1 with the pose at which a stage's leg is out of reach or singular in ``bad`` (2,)
     (x untouched: the caller raises the detailed error); 2 when the new state itself is (x
     updated, theta / G not: the sensors' own path raises).
     """
-    l1, l2, ia, ib, hh, b = c[0], c[1], c[2], c[3], c[4], c[5]
-    fcoul, eps, coulomb, c0, c1, sb_min, m_p, ial2, ibl1 = c[6], c[7], c[8] != 0.0, c[9], c[10], c[11], \
-        c[12], c[13], c[14]
+    l1, l2, c0, c1, sb_min = c[0], c[1], c[9], c[10], c[11]
 
     def stage(px: float, py: float, vx: float, vy: float, fx: float, fy: float, sx: float,
               sy: float) -> tuple[float, float, float, float, bool]:
-        mxx = myy = m_p
-        mxy = dxx = dxy = dyx = dyy = rx = ry = 0.0
-        for i in range(4):
-            dx, dy = px - legs[i, 0], py - legs[i, 1]
-            r2 = dx * dx + dy * dy
-            ca = (c0 + r2) / (c1 * r2)
-            s2 = 1.0 / r2 - ca * ca
-            if not s2 > 0.0:
-                return 0.0, 0.0, fx, fy, False
-            sa = legs[i, 2] * math.sqrt(s2)
-            ct, st = ca * dx - sa * dy, ca * dy + sa * dx
-            cp, sp = (dx - l1 * ct) / l2, (dy - l1 * st) / l2
-            sb, cb = ct * sp - st * cp, ct * cp + st * sp
-            if abs(sb) < sb_min:
-                return 0.0, 0.0, fx, fy, False
-            l1sb, l2sb = l1 * sb, l2 * sb
-            q1, q2 = 1.0 / l1sb, -1.0 / l2sb
-            gx, gy, kx, ky = cp * q1, sp * q1, ct * q2, st * q2
-            td, pd = gx * vx + gy * vy, kx * vx + ky * vy
-            hc, hs, cot = hh * cb, hh * sb, cb / sb
-            hcc = hc * cot
-            p11 = (ia * cot - hc * l1 / l2sb) * td + b
-            if coulomb:
-                z = td / eps
-                p11 += fcoul * (1.0 - z * z / 3.0 if abs(z) < 1e-4 else math.tanh(z) / z)
-            p12 = (ial2 / l1sb - hcc - hs) * pd
-            p21 = (hcc - ibl1 / l2sb + hs) * td
-            p22 = (hc * l2 / l1sb - ib * cot) * pd
-            iagx, hckx, ibkx = ia * gx, hc * kx, ib * kx
-            mxx += (iagx + 2.0 * hckx) * gx + ibkx * kx
-            mxy += (iagx + hckx) * gy + (hc * gx + ibkx) * ky
-            myy += (ia * gy + 2.0 * hc * ky) * gy + ib * ky * ky
-            ux, uy = p11 * gx + p21 * kx, p11 * gy + p21 * ky
-            wx, wy = p12 * gx + p22 * kx, p12 * gy + p22 * ky
-            dxx += ux * gx + wx * kx
-            dxy += ux * gy + wx * ky
-            dyx += uy * gx + wy * kx
-            dyy += uy * gy + wy * ky
-            rx += gx * u[i]
-            ry += gy * u[i]
+        t = terms_kernel(px, py, vx, vy, legs, c)               # Dynamics.terms(), then acceleration()
+        if t[0] != 0.0:
+            return 0.0, 0.0, fx, fy, False
+        mxx, mxy, myy, dxx, dxy, dyx, dyy = t[1], t[2], t[3], t[4], t[5], t[6], t[7]
         if sx != 0.0 or sy != 0.0:
             fx += mxx * sx + mxy * sy
             fy += mxy * sx + myy * sy
-        rx = rx - dxx * vx - dxy * vy + fx
-        ry = ry - dyx * vx - dyy * vy + fy
+        rx = t[8] * u[0] + t[10] * u[1] + t[12] * u[2] + t[14] * u[3] - dxx * vx - dxy * vy + fx
+        ry = t[9] * u[0] + t[11] * u[1] + t[13] * u[2] + t[15] * u[3] - dyx * vx - dyy * vy + fy
         det = mxx * myy - mxy * mxy
         return (myy * rx - mxy * ry) / det, (mxx * ry - mxy * rx) / det, fx, fy, True
 
@@ -352,4 +316,4 @@ def rk4_zoh(x: np.ndarray, u: np.ndarray, sx: float, sy: float, n: int, h: float
 
 #: The constants vector ``c`` of :func:`rk4_zoh`, in its order.
 _KERNEL_CONSTANTS = ("l1", "l2", "i_a", "i_b", "h", "b", "f_c / eps_c", "eps_c", "f_c > 0", "l1^2 - l2^2", "2 l1",
-                     "sin_beta_min", "m_p", "i_a l2", "i_b l1")
+                     "sin_beta_min", "m_p")

@@ -7,9 +7,13 @@ A_i + l1 e(theta_i) + l2 e(psi_i) = p.
 
 The functions here are the clear, vectorised reference path: they accept
 any number of poses p of shape (..., 2) and return per-leg arrays (..., 4).
-The fast single-state path of the dynamics (:mod:`rtctrl.model.dynamics`)
-repeats the inverse kinematics in scalar form for speed and is tested
-against this module.
+The single-pose paths are scalar: :meth:`Kinematics.legs_scalar` in Python, and the
+per-cycle ones compiled by numba (:mod:`rtctrl.jit`): :meth:`Kinematics.fk`
+(:func:`fk_kernel`) and :meth:`Kinematics.tool_velocity` (:func:`tool_velocity_kernel`
+with :func:`leg_kernel`), the arithmetic of the Python code they replaced in its order
+(bitwise its results, tested). The fast single-state path of the dynamics
+(:mod:`rtctrl.model.dynamics`) repeats the inverse kinematics in scalar form for speed
+and is tested against this module.
 
 Inverse kinematics without trigonometry: with d = p - A_i, r^2 = |d|^2,
 cos(alpha) = (l1^2 + r^2 - l2^2) / (2 l1 r) and theta = phi + sigma alpha
@@ -21,7 +25,7 @@ cos(alpha) = (l1^2 + r^2 - l2^2) / (2 l1 r) and theta = phi + sigma alpha
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -82,6 +86,25 @@ class Kinematics:
         #: per-leg constants of the scalar path: (A_x, A_y, sigma, theta_home)
         self._legs = tuple((float(self.anchors[i, 0]), float(self.anchors[i, 1]), float(self.sigma[i]),
                             float(self._theta_home[i])) for i in range(4))
+        #: the compiled kernels' model: legs (4, 4) rows (A_x, A_y, sigma, theta_home) (shared with
+        #: :mod:`rtctrl.model.dynamics`) and the constants (l1, l2, l1^2 - l2^2, 2 l1, sin_beta_min) (5,)
+        self._kernel_legs = np.array(self._legs, dtype=float)
+        self._kernel_k = np.array([self.l1, self.l2, self._ik_c0, self._ik_c1, self.params.sin_beta_min])
+        # fk_kernel, tool_velocity_kernel: compiled at the first fk() / tool_velocity() (not RT)
+        self._fk: Callable[..., Any] | None = None
+        self._tool_velocity: Callable[..., Any] | None = None
+
+    #: attributes holding compiled kernels, left out of a pickle (:meth:`__getstate__`)
+    _COMPILED_ATTRS: tuple[str, ...] = ("_fk", "_tool_velocity")
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The state without the compiled kernels: numba pickles a dispatcher without its cache link,
+        so the receiver would compile it again (seconds); unset, it is loaded through
+        :func:`rtctrl.jit.compiled` (from the cache) at its first use there."""
+        state = self.__dict__.copy()
+        for name in self._COMPILED_ATTRS:
+            state[name] = None
+        return state
 
     def legs_scalar(self, px: float, py: float) -> list[tuple]:
         """Scalar IK of the four legs at one pose: per leg (cos theta, sin theta, cos psi, sin psi,
@@ -89,8 +112,9 @@ class Kinematics:
 
         The single-pose fast path (plain float arithmetic, ~15 ns per operation against
         ~0.5 us per numpy call on a length-4 array); the formulas of :meth:`legs`.
-        The plant's compiled kernels (:func:`~rtctrl.model.dynamics.rk4_zoh`, ``terms_kernel``)
-        repeat them inline, operation for operation (bitwise-tested).
+        The compiled kernels (:func:`leg_kernel`, one leg; :func:`~rtctrl.model.dynamics.rk4_zoh`,
+        ``terms_kernel``) repeat them, operation for operation (bitwise-tested); this form stays
+        for the detailed error path and the Python callers.
         """
         l1, l2, c0, c1, sb_min = self.l1, self.l2, self._ik_c0, self._ik_c1, self.params.sin_beta_min
         out = []
@@ -178,53 +202,38 @@ class Kinematics:
         return self.anchors + self.l1 * c + self.l2 * e - np.asarray(p, dtype=float)[..., None, :]
 
     def fk(self, theta: np.ndarray, iterations: int = 3) -> np.ndarray:
-        """Tool position p (2,) m from the four drive angles theta (4,) rad.
+        """Tool position p (2,) m (a new array) from the four drive angles theta (4,) rad.
 
         The elbows B_i = A_i + l1 e(theta_i) lie at distance l2 from p. Circle 1
         subtracted from circles 2..4 gives the linear least-squares problem
         2 (B_i - B_1)^T p = |B_i|^2 - |B_1|^2 (3 equations, 2 unknowns); its
         solution is refined by ``iterations`` Gauss-Newton steps on the four
         residuals |p - B_i| - l2 (all legs weighted equally; only matters for
-        noisy angles). RT-safe (scalar arithmetic, one small output array).
+        noisy angles). RT-safe: one compiled call (:func:`fk_kernel`) and the output
+        array; the first call in a process compiles it or loads it from the cache (not RT;
+        the loop's warm-up makes it before the first cycle). Raises
+        :class:`SingularPoseError` naming the angles where the elbows are on one line,
+        :class:`ModelError` for theta not of shape (4,).
         """
-        l1, l2 = self.l1, self.l2
-        bx = [0.0] * 4
-        by = [0.0] * 4
-        for i, leg in enumerate(self._legs):
-            t = float(theta[i])
-            bx[i] = leg[0] + l1 * math.cos(t)
-            by[i] = leg[1] + l1 * math.sin(t)
-        # normal equations of the linear LS problem
-        n00 = n01 = n11 = r0 = r1 = 0.0
-        q1 = bx[0] * bx[0] + by[0] * by[0]
-        for i in range(1, 4):
-            ax, ay = 2.0 * (bx[i] - bx[0]), 2.0 * (by[i] - by[0])
-            rhs = bx[i] * bx[i] + by[i] * by[i] - q1
-            n00 += ax * ax
-            n01 += ax * ay
-            n11 += ay * ay
-            r0 += ax * rhs
-            r1 += ay * rhs
-        if not n00 * n11 - n01 * n01 > 1e-12 * (n00 + n11) ** 2:
-            raise SingularPoseError(f"fk: drive angles theta = {np.round(np.asarray(theta, float), 6).tolist()} rad "
+        out = np.empty(2)
+        self.fk_into(theta, out, iterations)
+        return out
+
+    def fk_into(self, theta: np.ndarray, out: np.ndarray, iterations: int = 3) -> None:
+        """:meth:`fk` into ``out`` (2,) (any writable sequence of 2 floats, e.g. a view x[:2]; left as
+        it was when fk raises): no array allocated for a C-contiguous float64 theta. RT-safe (as
+        :meth:`fk`)."""
+        if self._fk is None:
+            from rtctrl.jit import compiled
+
+            self._fk = compiled(fk_kernel, self._kernel_legs[:, 3].copy(), 3, self._kernel_legs, self._kernel_k,
+                                calls=(solve_sym2,))
+        t = _vector4(theta, "fk: drive angles theta")
+        status, px, py = self._fk(t, iterations, self._kernel_legs, self._kernel_k)
+        if status:
+            raise SingularPoseError(f"fk: drive angles theta = {np.round(t, 6).tolist()} rad "
                                     f"put the elbows on one line; the tool position is not determined")
-        px, py = solve_sym2(n00, n01, n11, r0, r1)
-        for _ in range(iterations):
-            h00 = h01 = h11 = g0 = g1 = 0.0
-            for i in range(4):
-                ex, ey = px - bx[i], py - by[i]
-                dist = math.sqrt(ex * ex + ey * ey)
-                ux, uy = ex / dist, ey / dist
-                res = dist - l2
-                h00 += ux * ux
-                h01 += ux * uy
-                h11 += uy * uy
-                g0 += ux * res
-                g1 += uy * res
-            dx, dy = solve_sym2(h00, h01, h11, g0, g1)
-            px -= dx
-            py -= dy
-        return np.array([px, py])
+        out[0], out[1] = px, py
 
     # ------------------------------------------------------------------ Jacobians
     def drive_jacobian(self, p: np.ndarray) -> np.ndarray:
@@ -257,16 +266,34 @@ class Kinematics:
             G[i, 0], G[i, 1] = g[2] * q, g[3] * q
 
     def tool_velocity(self, p: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
-        """Least-squares tool velocity v (2,) m/s = (G^T G)^{-1} G^T theta_dot from the 4 drive rates. RT-safe."""
-        sxx = sxy = syy = rx = ry = 0.0
-        for i, (gx, gy) in enumerate(self.drive_rows(float(p[0]), float(p[1]))):
-            td = float(theta_dot[i])
-            sxx += gx * gx
-            sxy += gx * gy
-            syy += gy * gy
-            rx += gx * td
-            ry += gy * td
-        return np.array(solve_sym2(sxx, sxy, syy, rx, ry))
+        """Least-squares tool velocity v (2,) m/s = (G^T G)^{-1} G^T theta_dot (a new array) at the pose
+        p (2,) m from the 4 drive rates theta_dot (4,) rad/s, G the drive Jacobian (:meth:`drive_rows`).
+
+        RT-safe: one compiled call (:func:`tool_velocity_kernel`) and the output array; the first
+        call in a process compiles it or loads it from the cache (not RT; the loop's warm-up makes
+        it before the first cycle). Raises like :meth:`legs` where a leg is out of reach or
+        singular, :class:`ModelError` for theta_dot not of shape (4,).
+        """
+        out = np.empty(2)
+        self.tool_velocity_into(p, theta_dot, out)
+        return out
+
+    def tool_velocity_into(self, p: np.ndarray, theta_dot: np.ndarray, out: np.ndarray) -> None:
+        """:meth:`tool_velocity` into ``out`` (2,) (any writable sequence of 2 floats, e.g. a view
+        x[2:]; left as it was when it raises): no array allocated for a C-contiguous float64
+        theta_dot. RT-safe (as :meth:`tool_velocity`)."""
+        if self._tool_velocity is None:
+            from rtctrl.jit import compiled
+
+            self._tool_velocity = compiled(tool_velocity_kernel, 0.0, 0.0, np.zeros(4), self._kernel_legs,
+                                           self._kernel_k, calls=(leg_kernel, solve_sym2))
+        px, py = float(p[0]), float(p[1])
+        status, vx, vy = self._tool_velocity(px, py, _vector4(theta_dot, "tool_velocity: drive rates theta_dot"),
+                                             self._kernel_legs, self._kernel_k)
+        if status:
+            self.legs_scalar(px, py)                   # raises the detailed error
+            raise SingularPoseError(f"pose p = ({px:.6g}, {py:.6g}) m: a leg is out of reach or singular")
+        out[0], out[1] = vx, vy
 
     def leg_jacobians(self, p: np.ndarray) -> np.ndarray:
         """J_i = K_i^{-1} (..., 4, 2, 2) with (theta_dot_i, psi_dot_i) = J_i p_dot.
@@ -307,3 +334,106 @@ class Kinematics:
             raise UnreachablePoseError(f"pose p = ({pts[i, 0]:.6g}, {pts[i, 1]:.6g}) m (point {i}) is outside the "
                                        f"workspace square |x|, |y| <= {w:g} m")
         self.legs(pts)
+
+
+# ---------------------------------------------------------------------- compiled kernels
+# Plain Python functions of floats and float64 arrays, compiled by :func:`rtctrl.jit.compiled`;
+# ``legs`` (4, 4) and ``k`` (5,) are :attr:`Kinematics._kernel_legs` / ``_kernel_k``. Each is the
+# arithmetic of the Python method it serves, operation for operation and in its order, so the
+# compiled results are bitwise those of the interpreted kernel and of that method (tested in
+# tests/test_kinematics_compiled.py).
+
+def _vector4(a: Any, what: str) -> np.ndarray:
+    """``a`` as the C-contiguous float64 (4,) array the kernels are compiled for (``a`` itself when it
+    is one: no copy); raises :class:`ModelError` naming ``what`` for another shape."""
+    v = np.ascontiguousarray(a, dtype=float)
+    if v.shape != (4,):
+        raise ModelError(f"{what} must have shape (4,), got {v.shape}")
+    return v
+
+
+def leg_kernel(px: float, py: float, i: int, legs: np.ndarray, k: np.ndarray) -> tuple[int, float, float, float,
+                                                                                          float, float, float]:
+    """Leg i of :meth:`Kinematics.legs_scalar` at the pose (px, py) m: (status, cos theta, sin theta,
+    cos psi, sin psi, sin beta, cos beta), status 0; 1 (the rest 0) where the leg is out of reach,
+    2 where it is singular (|sin beta| < sin_beta_min). Scalar, no allocation."""
+    l1, l2, c0, c1 = k[0], k[1], k[2], k[3]
+    dx, dy = px - legs[i, 0], py - legs[i, 1]
+    r2 = dx * dx + dy * dy
+    ca = (c0 + r2) / (c1 * r2)
+    s2 = 1.0 / r2 - ca * ca
+    if not s2 > 0.0:
+        return 1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    sa = legs[i, 2] * math.sqrt(s2)
+    ct, st = ca * dx - sa * dy, ca * dy + sa * dx
+    cp, sp = (dx - l1 * ct) / l2, (dy - l1 * st) / l2
+    sb = ct * sp - st * cp
+    if abs(sb) < k[4]:
+        return 2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    return 0, ct, st, cp, sp, sb, ct * cp + st * sp
+
+
+def tool_velocity_kernel(px: float, py: float, theta_dot: np.ndarray, legs: np.ndarray,
+                         k: np.ndarray) -> tuple[int, float, float]:
+    """:meth:`Kinematics.tool_velocity` at the pose (px, py) m from theta_dot (4,) rad/s: (status, vx,
+    vy), status 0, or that of :func:`leg_kernel` (vx = vy = 0) for the first leg out of reach or
+    singular. The rows g_i = e(psi_i) / (l1 sin beta_i) of :meth:`Kinematics.drive_rows`, then the
+    normal equations (G^T G) v = G^T theta_dot solved by :func:`solve_sym2`. No allocation."""
+    l1 = k[0]
+    sxx = sxy = syy = rx = ry = 0.0
+    for i in range(4):
+        status, _, _, cp, sp, sb, _ = leg_kernel(px, py, i, legs, k)
+        if status:
+            return status, 0.0, 0.0
+        q = 1.0 / (l1 * sb)
+        gx, gy = cp * q, sp * q
+        td = theta_dot[i]
+        sxx += gx * gx
+        sxy += gx * gy
+        syy += gy * gy
+        rx += gx * td
+        ry += gy * td
+    vx, vy = solve_sym2(sxx, sxy, syy, rx, ry)
+    return 0, vx, vy
+
+
+def fk_kernel(theta: np.ndarray, iterations: int, legs: np.ndarray, k: np.ndarray) -> tuple[int, float, float]:
+    """:meth:`Kinematics.fk` of theta (4,) rad: (status, px, py), status 0, or 1 (px = py = 0) where the
+    elbows are (numerically) on one line. The elbows B_i = A_i + l1 e(theta_i), the normal
+    equations of 2 (B_i - B_1)^T p = |B_i|^2 - |B_1|^2 (i = 2..4), then ``iterations`` Gauss-Newton
+    steps on the residuals |p - B_i| - l2. No allocation (the elbows in two tuples)."""
+    l1, l2 = k[0], k[1]
+    bx = (legs[0, 0] + l1 * math.cos(theta[0]), legs[1, 0] + l1 * math.cos(theta[1]),
+          legs[2, 0] + l1 * math.cos(theta[2]), legs[3, 0] + l1 * math.cos(theta[3]))
+    by = (legs[0, 1] + l1 * math.sin(theta[0]), legs[1, 1] + l1 * math.sin(theta[1]),
+          legs[2, 1] + l1 * math.sin(theta[2]), legs[3, 1] + l1 * math.sin(theta[3]))
+    # normal equations of the linear LS problem
+    n00 = n01 = n11 = r0 = r1 = 0.0
+    q1 = bx[0] * bx[0] + by[0] * by[0]
+    for i in range(1, 4):
+        ax, ay = 2.0 * (bx[i] - bx[0]), 2.0 * (by[i] - by[0])
+        rhs = bx[i] * bx[i] + by[i] * by[i] - q1
+        n00 += ax * ax
+        n01 += ax * ay
+        n11 += ay * ay
+        r0 += ax * rhs
+        r1 += ay * rhs
+    if not n00 * n11 - n01 * n01 > 1e-12 * (n00 + n11) ** 2:
+        return 1, 0.0, 0.0
+    px, py = solve_sym2(n00, n01, n11, r0, r1)
+    for _ in range(iterations):
+        h00 = h01 = h11 = g0 = g1 = 0.0
+        for i in range(4):
+            ex, ey = px - bx[i], py - by[i]
+            dist = math.sqrt(ex * ex + ey * ey)
+            ux, uy = ex / dist, ey / dist
+            res = dist - l2
+            h00 += ux * ux
+            h01 += ux * uy
+            h11 += uy * uy
+            g0 += ux * res
+            g1 += uy * res
+        dx, dy = solve_sym2(h00, h01, h11, g0, g1)
+        px -= dx
+        py -= dy
+    return 0, px, py

@@ -10,10 +10,12 @@ is identical to the nonlinear dynamics f(x, u) (no approximation).
 """
 from __future__ import annotations
 
+from typing import Callable, cast
+
 import numpy as np
 
 from rtctrl.errors import ModelError
-from rtctrl.model.discretisation import euler, zoh_expm, zoh_into
+from rtctrl.model.discretisation import compiled_zoh, euler, sdc_blocks, zoh_expm
 from rtctrl.model.dynamics import Dynamics
 from rtctrl.model.params import RobotParams
 
@@ -25,8 +27,12 @@ class Robot(Dynamics):
     (the RT-safe methods keep no state; callers own their output arrays).
     """
 
+    #: attributes holding compiled kernels, left out of a pickle (see Kinematics.__getstate__)
+    _COMPILED_ATTRS = Dynamics._COMPILED_ATTRS + ("_zoh",)
+
     def __init__(self, params: RobotParams | None = None) -> None:
         super().__init__(params)
+        self._zoh: Callable[..., None] | None = None   # sdc_zoh_into, compiled at the first sdc_discrete_into()
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
@@ -35,16 +41,20 @@ class Robot(Dynamics):
             raise ModelError(f"state must have 4 elements [px, py, vx, vy], got {len(x)}")
         return float(x[0]), float(x[1]), float(x[2]), float(x[3])
 
-    def _blocks(self, x: np.ndarray) -> tuple[tuple, tuple]:
-        """F = -M^{-1} D (4 floats, row-major) and H = M^{-1} G^T (8 floats, row-major)."""
-        mxx, mxy, myy, dxx, dxy, dyx, dyy, g = self.terms(*self._state(x))
-        det = mxx * myy - mxy * mxy
-        ixx, ixy, iyy = myy / det, -mxy / det, mxx / det
-        f = (-(ixx * dxx + ixy * dyx), -(ixx * dxy + ixy * dyy),
-             -(ixy * dxx + iyy * dyx), -(ixy * dxy + iyy * dyy))
-        hm = (ixx * g[0] + ixy * g[1], ixx * g[2] + ixy * g[3], ixx * g[4] + ixy * g[5], ixx * g[6] + ixy * g[7],
-              ixy * g[0] + iyy * g[1], ixy * g[2] + iyy * g[3], ixy * g[4] + iyy * g[5], ixy * g[6] + iyy * g[7])
-        return f, hm
+    def _raw_terms(self, x: np.ndarray) -> tuple:
+        """The 16 floats of the compiled terms kernel at x (4,) (status 0, M, D, G: see
+        :func:`~rtctrl.model.discretisation.sdc_blocks`): one compiled call, RT-safe after the first
+        (which compiles the kernel through :meth:`terms`). Raises as :meth:`terms` does where the
+        pose is out of reach or singular."""
+        px, py, vx, vy = self._state(x)
+        kernel = self._terms
+        if kernel is None:                                # the first call in the process
+            self.terms(px, py, vx, vy)                    # compiles the kernel (or raises)
+            kernel = cast(Callable[..., tuple], self._terms)
+        t = kernel(px, py, vx, vy, self._kernel_legs, self._kernel_c)
+        if t[0] != 0.0:
+            self.terms(px, py, vx, vy)                    # the same kernel fails: raises its detailed error
+        return t
 
     # ------------------------------------------------------------------ dynamics
     def dynamics(self, x: np.ndarray, u: np.ndarray, f_ext: np.ndarray | None = None) -> np.ndarray:
@@ -61,23 +71,29 @@ class Robot(Dynamics):
 
     # ------------------------------------------------------------------ SDC form
     def sdc_continuous(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(A_c (4,4), B_c (4,4)) of the exact linear-like form at x (4,)."""
-        f, hm = self._blocks(x)
+        """(A_c (4,4), B_c (4,4)) of the exact linear-like form at x (4,): F and H of
+        :func:`~rtctrl.model.discretisation.sdc_blocks` (interpreted; the blocks the ZOH of
+        :meth:`sdc_discrete_into` is formed from). Allocates: not RT."""
+        fh = sdc_blocks(self._raw_terms(x))
         A = np.zeros((4, 4))
         A[0, 2] = A[1, 3] = 1.0
-        A[2:, 2:] = np.reshape(f, (2, 2))
+        A[2:, 2:] = np.reshape(fh[:4], (2, 2))
         B = np.zeros((4, 4))
-        B[2:, :] = np.reshape(hm, (2, 4))
+        B[2:, :] = np.reshape(fh[4:], (2, 4))
         return A, B
 
     def sdc_discrete_into(self, x: np.ndarray, Ts: float, A_out: np.ndarray, B_out: np.ndarray) -> None:
-        """Frozen-coefficient ZOH (A, B) at x written into preallocated A_out, B_out (4,4). RT-safe.
-
-        One evaluation of the fast model terms plus the structured closed-form
-        ZOH of :func:`rtctrl.model.discretisation.zoh_into` (no expm).
+        """Frozen-coefficient ZOH (A, B) at x (4,) over Ts (s) written into preallocated A_out,
+        B_out (4,4) (float64, C-contiguous). RT-safe: two compiled calls, the model terms
+        (:func:`~rtctrl.model.dynamics.terms_kernel`) and the block formation plus structured
+        closed-form ZOH (:func:`~rtctrl.model.discretisation.sdc_zoh_into`, no expm). The first
+        call in a process compiles them or loads them from the cache (not RT; the loop's warm-up
+        makes it). Raises as :meth:`terms` where the pose is out of reach or singular.
         """
-        f, hm = self._blocks(x)
-        zoh_into(f, hm, float(Ts), A_out, B_out)
+        t = self._raw_terms(x)
+        if self._zoh is None:
+            self._zoh = compiled_zoh()
+        self._zoh(t, float(Ts), A_out, B_out)
 
     def sdc_discrete(self, x: np.ndarray, Ts: float, method: str = "zoh") -> tuple[np.ndarray, np.ndarray]:
         """Discrete (A (4,4), B (4,4)) with x_{k+1} ~ A x_k + B u_k, frozen at x.

@@ -33,6 +33,7 @@ class Reference:
         c = self.cfg
         self.t0, self.T = float(c.t_start), float(c.duration)
         self.center = np.array(c.center, dtype=float)
+        self._cx, self._cy = float(self.center[0]), float(self.center[1])   # as floats, for the scalar path
         if c.kind not in TRAJECTORY_KINDS:
             raise ConfigError("trajectory.kind", f"must be one of {', '.join(TRAJECTORY_KINDS)}, got {c.kind!r}")
         self.kind = c.kind
@@ -54,7 +55,7 @@ class Reference:
     # ------------------------------------------------------------------ path
     def _path(self, s, xp=np):
         """Components (x, y, x', y', x'', y'') of p(s), p'(s), p''(s) at path parameter(s) s in [0, 1]."""
-        cx, cy = float(self.center[0]), float(self.center[1])
+        cx, cy = self._cx, self._cy
         if self.kind == "sine_s":
             ax, by = self.cfg.amp_x, self.cfg.amp_y
             w1, w2 = 2.0 * math.pi, math.pi
@@ -73,10 +74,15 @@ class Reference:
     # ------------------------------------------------------------------ public
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p_d, v_d, a_d), each (2,), at time t (s); constant before t_start and after the motion. RT-safe."""
+        x, y, vx, vy, ax, ay = self.sample_floats(t)
+        return np.array([x, y]), np.array([vx, vy]), np.array([ax, ay])
+
+    def sample_floats(self, t: float) -> tuple[float, float, float, float, float, float]:
+        """:meth:`sample` as six floats (p_x, p_y, v_x, v_y, a_x, a_y) (m, m/s, m/s^2): no array
+        made. RT-safe."""
         s, sd, sdd = self._timelaw(float(t), _SCALAR)
         x, y, dx, dy, ddx, ddy = self._path(s, _SCALAR)
-        return (np.array([x, y]), np.array([dx * sd, dy * sd]),
-                np.array([ddx * sd * sd + dx * sdd, ddy * sd * sd + dy * sdd]))
+        return x, y, dx * sd, dy * sd, ddx * sd * sd + dx * sdd, ddy * sd * sd + dy * sdd
 
     def positions(self, t: np.ndarray) -> np.ndarray:
         """Reference positions (n, 2) m at the times t (n,) s."""

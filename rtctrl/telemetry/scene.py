@@ -20,7 +20,7 @@ Geometry comes from the model, never from formulas copied here: the tool point i
 the elbows are B_i = A_i + l1 e(theta_i), the definition of the drive angle theta_i
 (:mod:`rtctrl.model.kinematics`), with the model's ``anchors`` and ``l1``. The telemetry layer does
 not import the model: the composition root passes a :class:`SceneGeometry` holding the model's
-:class:`~rtctrl.model.kinematics.Kinematics` (any object with ``anchors``, ``l1`` and ``fk`` fits the protocol
+:class:`~rtctrl.model.kinematics.Kinematics` (any object with ``anchors``, ``l1``, ``fk`` and ``ik`` fits the protocol
 :class:`PlanarKinematics`) and the reference path (``Reference.path_points()``).
 
 For the live server::
@@ -86,6 +86,10 @@ class PlanarKinematics(Protocol):
         """Tool position p (2,) m of the drive angles theta (4,) rad."""
         ...
 
+    def ik(self, p: np.ndarray) -> np.ndarray:
+        """Drive angles theta (4,) rad of the tool position p (2,) m."""
+        ...
+
 
 @dataclass(frozen=True)
 class SceneGeometry:
@@ -121,7 +125,12 @@ class SceneGeometry:
         return {k: v for k, v in self.__dict__.items() if k != "_static"}   # SDK objects do not pickle
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        """In the receiving process (the telemetry sidecar) one FK now, before its loop starts: the
+        model's FK compiles, or loads from numba's cache, its kernel at its first call (seconds on a
+        loaded host, in which the sidecar's heartbeat would stop)."""
         self.__dict__.update(state)
+        if len(self.reference_path):
+            self.kinematics.fk(self.kinematics.ik(self.reference_path[0]))
 
 
 def leg_points(kinematics: PlanarKinematics, theta: Any) -> tuple[np.ndarray, np.ndarray]:
