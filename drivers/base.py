@@ -180,7 +180,7 @@ class DriveSet(ABC):
         u, lim = self._u, self.torque_limit
         # np.clip's values (NaN passes through) by its two ufuncs: the np.clip wrapper costs twice as much
         np.minimum(np.maximum(torque, -lim, out=u), lim, out=u)
-        if not math.isfinite(u.dot(u)):       # bounded by n lim^2 once clipped: not finite only for a NaN
+        if not math.isfinite(u.dot(u)):       # bounded by n lim^2 once clipped: a NaN (or an absurd limit)
             u[:] = 0.0
             raise DriveError(f"write() refused non-finite torque {np.asarray(torque, float).tolist()} N m")
         self._write(self._u)

@@ -26,8 +26,9 @@ from rtctrl.model.params import RobotParams
 from sim_hw.settings import PlantConfig
 
 #: steps whose encoder noise and disturbance samples are taken at once (per-step numpy calls on
-#: 4 values cost more than the values)
-_WINDOW = 1024
+#: 4 values cost more than the values); small, because the refill runs inside a step, i.e. inside
+#: the sim drives' write (tens of µs at 128; a 1024-step window cost 1-1.4 ms on this host)
+_WINDOW = 128
 
 
 def true_params(robot: Robot, cfg: PlantConfig) -> RobotParams:
@@ -103,7 +104,7 @@ class Plant:
         if terms is None:
             terms = self.true.terms(*self._x)
         mxx, mxy, myy = terms[:3]
-        ax, ay = self._accel_disturbance()
+        ax, ay = self._w_a                                     # sigma_a w_a(k) (m/s^2) of the period
         return mxx * ax + mxy * ay, mxy * ax + myy * ay
 
     def step(self, u: np.ndarray) -> None:
@@ -128,10 +129,6 @@ class Plant:
         self._draw_noise()
         if sensed:                                             # the integrator formed the new step's geometry
             self._legs_k = self.k
-
-    def _accel_disturbance(self) -> tuple[float, float]:
-        """sigma_a w_a(k) (m/s^2) of the current period ((0, 0) without a disturbance)."""
-        return self._w_a
 
     # ------------------------------------------------------------------ sensors
     def _draw_noise(self) -> None:
@@ -159,11 +156,11 @@ class Plant:
         self._noise = s * self._rng.standard_normal((_WINDOW, 4)) if s > 0 else None
         d = self.disturbance
         if d is None:
-            self._wa: list[tuple[float, float]] = [(0.0, 0.0)] * _WINDOW
+            self._wa: list[list[float]] = [[0.0, 0.0]] * _WINDOW
             self._wy: np.ndarray | None = None
         else:
             w = d.samples(k, _WINDOW)
-            self._wa = list(map(tuple, (d.cfg.sigma_a * w[:, :2]).tolist()))
+            self._wa = (d.cfg.sigma_a * w[:, :2]).tolist()         # per step [ax, ay] as floats
             self._wy = d.cfg.sigma_y * w[:, 2:4]
 
     def _geometry(self) -> tuple[np.ndarray, np.ndarray]:

@@ -56,9 +56,12 @@ def _operation_enabled(statusword: int) -> bool:
 
 
 def test_hil_run_completes_the_trajectory_and_tracks_like_the_sim_backend(tmp_path):
-    # both daemons at once: two cores, and the loops do not share anything
-    hil = _start(_cmd(HIL, tmp_path / "hil.json"))
-    sim = _start(_cmd(DEFAULT, tmp_path / "sim.json"))
+    # both daemons at once: two cores, and the loops do not share anything. Without the random
+    # disturbance: its realization over the motion shifts with the cycles the start-up gate ran (wall
+    # time), a few % of the RMS from run to run; without it both runs are deterministic
+    calm = [*SHORT, "disturbance.enabled=false"]
+    hil = _start(_cmd(HIL, tmp_path / "hil.json", sets=calm))
+    sim = _start(_cmd(DEFAULT, tmp_path / "sim.json", sets=calm))
     out_h, err_h = hil.communicate(timeout=60)
     out_s, err_s = sim.communicate(timeout=60)
     assert hil.returncode == 0, err_h
@@ -72,10 +75,10 @@ def test_hil_run_completes_the_trajectory_and_tracks_like_the_sim_backend(tmp_pa
         assert summary["final"]["torque"] == [0.0] * 4
     assert h["backend"] == "canopen402" and s["backend"] == "sim"
     assert not any(_operation_enabled(w) for w in h["final"]["drive_status"])
-    # same (default) controller, plant and disturbance; HIL adds torque (1/1000 rated) and encoder
-    # (2^20 counts/rev) quantisation and the CAN round trip; the estimator only uses the angles
+    # same (default) controller and plant; HIL adds torque (1/1000 rated) and encoder (2^20 counts/rev)
+    # quantisation and the CAN round trip (measured 6e-5 relative); the estimator only uses the angles
     assert h["controller"] == s["controller"] == "mpc_ha_reference"
-    assert h["tracking_rms"] == pytest.approx(s["tracking_rms"], rel=0.05)
+    assert h["tracking_rms"] == pytest.approx(s["tracking_rms"], rel=0.01)
     assert s["tracking_rms"] < 0.01
 
 

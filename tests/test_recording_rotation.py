@@ -369,16 +369,16 @@ def test_only_the_cycles_time_rotates(tmp_path):
     assert len(first.events) == 40 and len(first.status) == 1
 
 
-def test_a_scene_sent_to_the_sidecar_arrives_with_its_fk_compiled():
+def test_a_scene_warms_its_fk_before_the_sidecar_consumes():
     """The sidecar gets the scene pickled (the model's kernels left out: numba would recompile a pickled
-    dispatcher). On arrival it makes one FK, so the kernel is compiled or loaded before the sidecar's loop
-    starts, not at its first scene frame (seconds under load: the sidecar's heartbeat stopped and it was
+    dispatcher) and warms it before it consumes: the FK kernel is compiled or loaded then, not at the
+    first scene frame inside its loop (seconds under load: the sidecar's heartbeat stopped and it was
     restarted as hung, over and over)."""
     import pickle
 
-    fresh = SceneGeometry(Kinematics(), Reference().path_points(), KIN.params.workspace_half)
-    assert fresh.kinematics._fk is None                       # built: nothing compiled yet
-    arrived = pickle.loads(pickle.dumps(fresh))
+    arrived = pickle.loads(pickle.dumps(SceneGeometry(Kinematics(), np.zeros((0, 2)), None)))
+    assert arrived.kinematics._fk is None                     # nothing compiled on arrival
+    arrived.warm()
     assert arrived.kinematics._fk is not None
     theta = KIN.ik(np.array([0.01, -0.02]))
     assert arrived.kinematics.fk(theta).tolist() == KIN.fk(theta).tolist()

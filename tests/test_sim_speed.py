@@ -8,7 +8,9 @@ Jacobian per sensor read), kept as the reference. The closed-loop runs through t
 loop (:func:`rtctrl.assembly.simulate`) on both must give the same trajectories to 1e-12 (they
 are bitwise equal by construction: same operations in the same order). The whole run (loop,
 statistics, drives, plant) is also compared with the revision before the issue-12 simulation
-work (:data:`BASELINE`, its tree exported with ``git archive`` and run in a fresh interpreter).
+work (:data:`BASELINE`, its tree exported with ``git archive`` and run in a fresh interpreter), and
+the default controller's with the revision before its per-cycle pieces were compiled
+(:data:`BASELINE_CYCLE`).
 No timing is asserted here (benchmarks/bench_model.py).
 """
 from __future__ import annotations
@@ -35,6 +37,8 @@ from sim_hw.plant import Plant
 REPO = Path(__file__).resolve().parents[1]
 #: the revision before issue 12's simulation work (loop statistics, supervisor, sinks, compiled plant)
 BASELINE = "7ee36cb"
+#: the revision before the per-cycle pieces were compiled (FK, ZOH, estimator, plan keeping, plant noise)
+BASELINE_CYCLE = "fc90e2c"
 
 #: record fields compared between the two runs
 FIELDS = ("theta", "y", "xhat", "r", "u_r", "u", "sqrt_j")
@@ -172,19 +176,24 @@ np.savez(out, records=res.records, truth=np.array(truth), summary=json.dumps(
 """
 
 
-def test_whole_run_equals_the_baseline_revision():
-    """The whole offline run of computed torque (whose controller issue 12 leaves alone), with
-    Coulomb friction, mass mismatch, the disturbance and encoder noise: every record field (loop
-    timing on the simulated clock included), the true trajectory and the run's statistics equal
-    those of :data:`BASELINE`'s tree to 1e-12 (in fact bitwise)."""
+@pytest.mark.parametrize("baseline, extra", [
+    (BASELINE, ["controller.kind=computed_torque",
+                "disturbance.alpha_a=[]"]),                    # the baseline's default disturbance (white)
+    (BASELINE_CYCLE, ["loop.duration=1.2"]),                   # the default controller, past 2 noise windows
+], ids=["computed_torque", "default"])
+def test_whole_run_equals_the_baseline_revision(baseline, extra):
+    """The whole offline run, with Coulomb friction, mass mismatch, the disturbance and encoder noise:
+    every record field (loop timing on the simulated clock included), the true trajectory and the
+    run's statistics equal those of the baseline's tree to 1e-12. Computed torque against
+    :data:`BASELINE` (in fact bitwise); the default controller against :data:`BASELINE_CYCLE` (its
+    estimator's sums are not BLAS's: 1e-13)."""
     try:
-        commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--verify", f"{BASELINE}^{{commit}}"],
+        commit = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--verify", f"{baseline}^{{commit}}"],
                                 check=True, capture_output=True, text=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
-        pytest.skip(f"revision {BASELINE} not in this checkout (a shallow clone)")
+        pytest.skip(f"revision {baseline} not in this checkout (a shallow clone)")
     overrides = ["trajectory.t_start=0.1", "trajectory.duration=1.0", "trajectory.t_end=1.3", "loop.duration=0.8",
-                 "controller.kind=computed_torque", "plant.encoder_noise=1e-5", "plant.substeps=2",
-                 "disturbance.alpha_a=[]"]                     # the baseline's default disturbance (white)
+                 "plant.encoder_noise=1e-5", "plant.substeps=2", *extra]
     with tempfile.TemporaryDirectory(prefix="rtctrl-baseline-") as tmp:
         tree = Path(tmp) / "tree"
         tree.mkdir()
@@ -208,7 +217,8 @@ def test_whole_run_equals_the_baseline_revision():
         np.testing.assert_allclose(new[name].astype(float), old[name].astype(float), rtol=0, atol=1e-12,
                                    err_msg=name)
     summary = res.summary()
-    assert {k: summary[k] for k in old_summary} == old_summary
+    for key, value in old_summary.items():              # tracking figures from the records: 1e-12 too
+        assert summary[key] == (pytest.approx(value, rel=0, abs=1e-12) if isinstance(value, float) else value), key
 
 
 def test_sensor_reads_match_the_model_and_repeat():

@@ -48,7 +48,8 @@ class Estimator:
     The caller evaluates the model: :meth:`correct` with y, then A_k, B_k at
     :attr:`linearisation_point` (x̂_{k|k} or x*_k), then :meth:`predict`. Each is one compiled
     call (:func:`correct_kernel`, :func:`predict_kernel`; compiled, or loaded from numba's
-    cache, at construction). RT-safe.
+    cache, at construction): the matrix formulas in plain sums, equal to numpy's matmul to
+    round-off, not bitwise (BLAS sums in its own order; 1e-13 N m in the closed loop). RT-safe.
     """
 
     def __init__(self, H: np.ndarray, G: np.ndarray, C: np.ndarray, *, form: str = "absolute") -> None:
@@ -123,23 +124,27 @@ def predict_kernel(A: np.ndarray, B: np.ndarray, H: np.ndarray, u: np.ndarray, u
     B u_r into ``x_nom``, x̂⁺ = x*⁺ + A (x̂ − x*) + B (u − u_r) + H ν. Compiled by :class:`Estimator`."""
     n, m = B.shape
     p = nu.shape[0]
-    for i in range(n):
-        s = 0.0                                               # the new state, or the new deviation
+    for i in range(n):                # each product summed on its own, then added in the order of
+        sa = 0.0                      # the numpy expression it replaced: ((A x + B u) [+ x*⁺]) + H ν
         for j in range(n):
-            s += A[i, j] * (x_pred[j] - x_nom[j] if deviation else x_pred[j])
+            sa += A[i, j] * (x_pred[j] - x_nom[j] if deviation else x_pred[j])
+        sb = 0.0
         for j in range(m):
-            s += B[i, j] * (u[j] - u_r[j] if deviation else u[j])
+            sb += B[i, j] * (u[j] - u_r[j] if deviation else u[j])
+        s = sa + sb
         if deviation:
-            nom = 0.0
+            na = 0.0
             for j in range(n):
-                nom += A[i, j] * x_nom[j]
+                na += A[i, j] * x_nom[j]
+            nb = 0.0
             for j in range(m):
-                nom += B[i, j] * u_r[j]
-            w[i] = nom
-            s += nom
+                nb += B[i, j] * u_r[j]
+            w[i] = na + nb
+            s += w[i]
+        sh = 0.0
         for j in range(p):
-            s += H[i, j] * nu[j]
-        t[i] = s
+            sh += H[i, j] * nu[j]
+        t[i] = s + sh
     for i in range(n):
         x_pred[i] = t[i]
         if deviation:

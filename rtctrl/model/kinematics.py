@@ -345,7 +345,9 @@ class Kinematics:
 
 def _vector4(a: Any, what: str) -> np.ndarray:
     """``a`` as the C-contiguous float64 (4,) array the kernels are compiled for (``a`` itself when it
-    is one: no copy); raises :class:`ModelError` naming ``what`` for another shape."""
+    is one: no copy); raises :class:`ModelError` naming ``what`` for another shape. A read-only
+    array (e.g. ``np.frombuffer``) is another numba type: its first call compiles a second
+    version (seconds), so the RT callers pass writable arrays."""
     v = np.ascontiguousarray(a, dtype=float)
     if v.shape != (4,):
         raise ModelError(f"{what} must have shape (4,), got {v.shape}")
@@ -356,7 +358,9 @@ def leg_kernel(px: float, py: float, i: int, legs: np.ndarray, k: np.ndarray) ->
                                                                                           float, float, float]:
     """Leg i of :meth:`Kinematics.legs_scalar` at the pose (px, py) m: (status, cos theta, sin theta,
     cos psi, sin psi, sin beta, cos beta), status 0; 1 (the rest 0) where the leg is out of reach,
-    2 where it is singular (|sin beta| < sin_beta_min). Scalar, no allocation."""
+    2 where it is singular (|sin beta| < sin_beta_min). Scalar, no allocation. The same leg
+    arithmetic is inline in :mod:`rtctrl.model.dynamics`' kernels: a kernel may call only kernels
+    of its own file (:func:`rtctrl.jit.compiled`), and the bitwise tests tie the copies together."""
     l1, l2, c0, c1 = k[0], k[1], k[2], k[3]
     dx, dy = px - legs[i, 0], py - legs[i, 1]
     r2 = dx * dx + dy * dy

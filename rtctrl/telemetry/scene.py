@@ -125,12 +125,15 @@ class SceneGeometry:
         return {k: v for k, v in self.__dict__.items() if k != "_static"}   # SDK objects do not pickle
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        """In the receiving process (the telemetry sidecar) one FK now, before its loop starts: the
-        model's FK compiles, or loads from numba's cache, its kernel at its first call (seconds on a
-        loaded host, in which the sidecar's heartbeat would stop)."""
         self.__dict__.update(state)
-        if len(self.reference_path):
-            self.kinematics.fk(self.kinematics.ik(self.reference_path[0]))
+
+    def warm(self) -> None:
+        """One FK now, at the centre of the anchors: the model's FK compiles, or loads from numba's
+        cache, its kernel at its first call (seconds on a loaded host). The telemetry sidecar calls
+        this before it starts consuming, so that its first scene frame does not stop its heartbeat.
+        Not RT."""
+        centre = np.asarray(self.kinematics.anchors, dtype=float).reshape(4, 2).mean(axis=0)
+        self.kinematics.fk(self.kinematics.ik(centre))
 
 
 def leg_points(kinematics: PlanarKinematics, theta: Any) -> tuple[np.ndarray, np.ndarray]:
