@@ -23,6 +23,7 @@ from rtctrl import config
 from rtctrl.errors import ModelError
 from rtctrl.model import Robot
 from rtctrl.model.discretisation import compiled_zoh, sdc_blocks, sdc_zoh_into, zoh_expm
+from rtctrl.model.dynamics import terms_kernel
 
 REPO = Path(__file__).resolve().parents[1]
 #: the revision before the compiled discretisation: its Python ``_blocks`` + ``zoh_into`` is the oracle
@@ -186,8 +187,8 @@ def test_unreachable_pose_raises_and_leaves_the_outputs():
 
 
 def test_pickled_robot_leaves_the_compiled_kernel_out():
-    """A pickled model (sent to another process) carries no compiled ZOH kernel: the receiver
-    loads it through rtctrl.jit at its first call, with the same result."""
+    """A pickled model (sent to another process) carries no compiled ZOH kernel: the receiver runs
+    the kernels' Python source (no numba there), with the same result."""
     robot = Robot()
     x, A, B = np.array([0.02, 0.01, 0.05, -0.03]), np.empty((4, 4)), np.empty((4, 4))
     robot.sdc_discrete_into(x, 0.002, A, B)
@@ -199,3 +200,4 @@ def test_pickled_robot_leaves_the_compiled_kernel_out():
     A2, B2 = np.empty((4, 4)), np.empty((4, 4))
     copy.sdc_discrete_into(x, 0.002, A2, B2)
     assert _same(A2, A) and _same(B2, B)
+    assert copy._zoh is sdc_zoh_into and copy._terms is terms_kernel       # interpreted

@@ -251,10 +251,10 @@ def test_tool_velocity_raises_the_detailed_error(kin, where):
     assert str(new.value) == str(old.value)
 
 
-def test_a_pickled_model_loads_its_kernels_afresh(kin):
+def test_a_pickled_model_runs_its_kernels_python_source(kin):
     """numba pickles a dispatcher without its cache: the model is pickled without its kernels and
-    loads them through rtctrl.jit (from the cache) at its first call on the other side, with the
-    same results."""
+    runs their Python source on the other side (the telemetry sidecar's scene: no numba there),
+    with the same results."""
     p = np.array([0.02, 0.05])
     theta = kin.ik(p)
     kin.fk(theta), kin.tool_velocity(p, np.ones(4))
@@ -263,4 +263,5 @@ def test_a_pickled_model_loads_its_kernels_afresh(kin):
     copy = pickle.loads(blob)
     assert kin._fk is not None and copy._fk is None and copy._tool_velocity is None
     assert copy.fk(theta).tolist() == kin.fk(theta).tolist()
+    assert copy._fk is fk_kernel                                  # the Python source, not compiled
     assert copy.tool_velocity(p, np.ones(4)).tolist() == kin.tool_velocity(p, np.ones(4)).tolist()

@@ -369,16 +369,22 @@ def test_only_the_cycles_time_rotates(tmp_path):
     assert len(first.events) == 40 and len(first.status) == 1
 
 
-def test_a_scene_warms_its_fk_before_the_sidecar_consumes():
-    """The sidecar gets the scene pickled (the model's kernels left out: numba would recompile a pickled
-    dispatcher) and warms it before it consumes: the FK kernel is compiled or loaded then, not at the
-    first scene frame inside its loop (seconds under load: the sidecar's heartbeat stopped and it was
-    restarted as hung, over and over)."""
+def test_a_scene_sent_to_the_sidecar_needs_no_numba(tmp_path):
+    """The sidecar gets the scene pickled: its model arrives running its kernels' Python source (numba
+    would recompile a pickled dispatcher; the niced sidecar compiling FK for seconds, beside two hogs
+    tens of seconds, stopped its heartbeat or its start). In a fresh interpreter: FK of the unpickled
+    scene without importing numba, the same floats as the compiled FK here."""
     import pickle
+    import subprocess
+    import sys
 
-    arrived = pickle.loads(pickle.dumps(SceneGeometry(Kinematics(), np.zeros((0, 2)), None)))
-    assert arrived.kinematics._fk is None                     # nothing compiled on arrival
-    arrived.warm()
-    assert arrived.kinematics._fk is not None
     theta = KIN.ik(np.array([0.01, -0.02]))
-    assert arrived.kinematics.fk(theta).tolist() == KIN.fk(theta).tolist()
+    blob = tmp_path / "scene.pickle"
+    blob.write_bytes(pickle.dumps((GEOMETRY, theta)))
+    probe = ("import json, pickle, sys; scene, theta = pickle.loads(open(sys.argv[1], 'rb').read()); "
+             "print(json.dumps([scene.kinematics.fk(theta).tolist(), 'numba' in sys.modules]))")
+    out = subprocess.run([sys.executable, "-c", probe, str(blob)], capture_output=True, text=True, check=True,
+                         timeout=120).stdout
+    p, numba_imported = json.loads(out)
+    assert not numba_imported
+    assert p == KIN.fk(theta).tolist()                               # bitwise the compiled FK

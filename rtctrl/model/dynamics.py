@@ -125,9 +125,7 @@ class Dynamics(Kinematics):
         errors as :meth:`legs`.
         """
         if self._terms is None:
-            from rtctrl.jit import compiled
-
-            self._terms = compiled(terms_kernel, 0.0, 0.0, 0.0, 0.0, self._kernel_legs, self._kernel_c)
+            self._terms = self._kernel(terms_kernel, 0.0, 0.0, 0.0, 0.0, self._kernel_legs, self._kernel_c)
         t = self._terms(float(px), float(py), float(vx), float(vy), self._kernel_legs, self._kernel_c)
         if t[0] != 0.0:
             self.legs_scalar(float(px), float(py))          # raises the detailed error
@@ -143,13 +141,11 @@ class Dynamics(Kinematics):
         has none (out of reach or singular: :meth:`sensors_into` raises there). :func:`rk4_zoh`,
         compiled by numba: made here, not RT; the step is RT-safe. Raises like :meth:`legs` where
         a stage's pose is out of reach or singular, x left as it was."""
-        from rtctrl.jit import compiled
-
         legs, c = self._kernel_legs, self._kernel_c
         bad = np.zeros(2)
         x0 = np.array([0.5 * (legs[0, 0] + legs[2, 0]), 0.5 * (legs[0, 1] + legs[2, 1]), 0.0, 0.0])
-        kernel = compiled(rk4_zoh, x0, np.zeros(4), 0.0, 0.0, 1, 1e-3, legs, c, bad, np.zeros(4), np.zeros((4, 2)),
-                          calls=(terms_kernel,))
+        kernel = self._kernel(rk4_zoh, x0, np.zeros(4), 0.0, 0.0, 1, 1e-3, legs, c, bad, np.zeros(4),
+                              np.zeros((4, 2)), calls=(terms_kernel,))
 
         def step(x: np.ndarray, u: np.ndarray, sx: float, sy: float, n: int, h: float, theta: np.ndarray,
                  G: np.ndarray) -> bool:

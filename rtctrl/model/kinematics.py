@@ -93,18 +93,32 @@ class Kinematics:
         # fk_kernel, tool_velocity_kernel: compiled at the first fk() / tool_velocity() (not RT)
         self._fk: Callable[..., Any] | None = None
         self._tool_velocity: Callable[..., Any] | None = None
+        self._compile = True                 # False in a pickled copy (__getstate__): the kernels' Python source
 
     #: attributes holding compiled kernels, left out of a pickle (:meth:`__getstate__`)
     _COMPILED_ATTRS: tuple[str, ...] = ("_fk", "_tool_velocity")
 
     def __getstate__(self) -> dict[str, Any]:
-        """The state without the compiled kernels: numba pickles a dispatcher without its cache link,
-        so the receiver would compile it again (seconds); unset, it is loaded through
-        :func:`rtctrl.jit.compiled` (from the cache) at its first use there."""
+        """The state without the compiled kernels, as a model that runs their Python source. numba
+        pickles a dispatcher without its cache link (the receiver would compile it again: seconds),
+        and the one receiver, the telemetry sidecar's scene (niced, beside the loop, FK at the scene
+        rate), needs no numba: the kernels are plain Python, the same floats (tested), ~10x slower.
+        A process that needs the model at cycle speed makes its own."""
         state = self.__dict__.copy()
         for name in self._COMPILED_ATTRS:
             state[name] = None
+        state["_compile"] = False
         return state
+
+    def _kernel(self, fn: Callable[..., Any], *warm_args: Any, calls: tuple[Callable[..., Any], ...] = ()
+                ) -> Callable[..., Any]:
+        """``fn`` compiled (:func:`rtctrl.jit.compiled`, which also warms it with ``warm_args``), or ``fn``
+        itself in a pickled copy (:meth:`__getstate__`). Not RT."""
+        if not self._compile:
+            return fn
+        from rtctrl.jit import compiled
+
+        return compiled(fn, *warm_args, calls=calls)
 
     def legs_scalar(self, px: float, py: float) -> list[tuple]:
         """Scalar IK of the four legs at one pose: per leg (cos theta, sin theta, cos psi, sin psi,
@@ -224,10 +238,8 @@ class Kinematics:
         it was when fk raises): no array allocated for a C-contiguous float64 theta. RT-safe (as
         :meth:`fk`)."""
         if self._fk is None:
-            from rtctrl.jit import compiled
-
-            self._fk = compiled(fk_kernel, self._kernel_legs[:, 3].copy(), 3, self._kernel_legs, self._kernel_k,
-                                calls=(solve_sym2,))
+            self._fk = self._kernel(fk_kernel, self._kernel_legs[:, 3].copy(), 3, self._kernel_legs, self._kernel_k,
+                                    calls=(solve_sym2,))
         t = _vector4(theta, "fk: drive angles theta")
         status, px, py = self._fk(t, iterations, self._kernel_legs, self._kernel_k)
         if status:
@@ -283,10 +295,8 @@ class Kinematics:
         x[2:]; left as it was when it raises): no array allocated for a C-contiguous float64
         theta_dot. RT-safe (as :meth:`tool_velocity`)."""
         if self._tool_velocity is None:
-            from rtctrl.jit import compiled
-
-            self._tool_velocity = compiled(tool_velocity_kernel, 0.0, 0.0, np.zeros(4), self._kernel_legs,
-                                           self._kernel_k, calls=(leg_kernel, solve_sym2))
+            self._tool_velocity = self._kernel(tool_velocity_kernel, 0.0, 0.0, np.zeros(4), self._kernel_legs,
+                                               self._kernel_k, calls=(leg_kernel, solve_sym2))
         px, py = float(p[0]), float(p[1])
         status, vx, vy = self._tool_velocity(px, py, _vector4(theta_dot, "tool_velocity: drive rates theta_dot"),
                                              self._kernel_legs, self._kernel_k)

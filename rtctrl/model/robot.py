@@ -15,7 +15,7 @@ from typing import Callable, cast
 import numpy as np
 
 from rtctrl.errors import ModelError
-from rtctrl.model.discretisation import compiled_zoh, euler, sdc_blocks, zoh_expm
+from rtctrl.model.discretisation import compiled_zoh, euler, sdc_blocks, sdc_zoh_into, zoh_expm
 from rtctrl.model.dynamics import Dynamics
 from rtctrl.model.params import RobotParams
 
@@ -92,7 +92,7 @@ class Robot(Dynamics):
         """
         t = self._raw_terms(x)
         if self._zoh is None:
-            self._zoh = compiled_zoh()
+            self._zoh = compiled_zoh() if self._compile else sdc_zoh_into
         self._zoh(t, float(Ts), A_out, B_out)
 
     def sdc_discrete(self, x: np.ndarray, Ts: float, method: str = "zoh") -> tuple[np.ndarray, np.ndarray]:

@@ -20,7 +20,7 @@ Geometry comes from the model, never from formulas copied here: the tool point i
 the elbows are B_i = A_i + l1 e(theta_i), the definition of the drive angle theta_i
 (:mod:`rtctrl.model.kinematics`), with the model's ``anchors`` and ``l1``. The telemetry layer does
 not import the model: the composition root passes a :class:`SceneGeometry` holding the model's
-:class:`~rtctrl.model.kinematics.Kinematics` (any object with ``anchors``, ``l1``, ``fk`` and ``ik`` fits the protocol
+:class:`~rtctrl.model.kinematics.Kinematics` (any object with ``anchors``, ``l1`` and ``fk`` fits the protocol
 :class:`PlanarKinematics`) and the reference path (``Reference.path_points()``).
 
 For the live server::
@@ -86,10 +86,6 @@ class PlanarKinematics(Protocol):
         """Tool position p (2,) m of the drive angles theta (4,) rad."""
         ...
 
-    def ik(self, p: np.ndarray) -> np.ndarray:
-        """Drive angles theta (4,) rad of the tool position p (2,) m."""
-        ...
-
 
 @dataclass(frozen=True)
 class SceneGeometry:
@@ -126,14 +122,6 @@ class SceneGeometry:
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
-
-    def warm(self) -> None:
-        """One FK now, at the centre of the anchors: the model's FK compiles, or loads from numba's
-        cache, its kernel at its first call (seconds on a loaded host). The telemetry sidecar calls
-        this before it starts consuming, so that its first scene frame does not stop its heartbeat.
-        Not RT."""
-        centre = np.asarray(self.kinematics.anchors, dtype=float).reshape(4, 2).mean(axis=0)
-        self.kinematics.fk(self.kinematics.ik(centre))
 
 
 def leg_points(kinematics: PlanarKinematics, theta: Any) -> tuple[np.ndarray, np.ndarray]:

@@ -1000,8 +1000,6 @@ def _main(chan_name: str, caps: tuple[int, ...], setup_blob: bytes, part: _Part,
     try:
         setup: _Setup = pickle.loads(setup_blob)
         _yield_to_the_loop(setup.telemetry.sidecar_nice, setup.loop_cpu)
-        if setup.scene is not None:       # niced and off the loop's CPU first: this may compile (seconds)
-            setup.scene.warm()
         chan = Channel.attach(chan_name, caps)
         consumer = _Consumer(chan, setup, part, report)
     except Exception as exc:  # report why to the loop's process, which raises
