@@ -176,7 +176,10 @@ def test_stop_is_never_busy_and_goes_first_under_a_flood(daemons, zopen):
         busy += json.loads(r.err.payload.to_bytes())["text"].startswith("busy")
     assert busy == 40 - MAILBOX
     stops = [z.get("rtctrl/pkm/cmd/stop", payload=nonce(), timeout=60.0) for _ in range(5)]
-    time.sleep(0.3)
+    # a barrier, not a sleep: the plane handles one session's queries in order, so once a disable sent after
+    # the stops is answered "busy", all five stops are in (beside CPU hogs 0.3 s was not always enough)
+    (barrier,) = list(z.get("rtctrl/pkm/cmd/disable", payload=nonce(), timeout=60.0))
+    assert barrier.err is not None and json.loads(barrier.err.payload.to_bytes())["text"].startswith("busy")
     d.options["stall"].clear()                            # the loop polls again
     answers = []
     for handler in stops:

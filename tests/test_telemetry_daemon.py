@@ -74,7 +74,8 @@ def test_daemon_streams_answers_and_obeys_stop(tmp_path):
             "telemetry.name=robo1", f"telemetry.listen=[tcp/127.0.0.1:{daemon_port}]",
             f"telemetry.connect=[tcp/127.0.0.1:{sub_port}]", "telemetry.commands=true",
             "telemetry.status_period=0.2",
-            "telemetry.command_timeout=30"]        # a stalled VM must not turn an answer into a timeout
+            "telemetry.command_timeout=30",        # a stalled VM must not turn an answer into a timeout
+            "telemetry.sidecar_nice=0"]            # beside CPU hogs a niced sidecar fell behind: records lost, exit 4
     cmd = [sys.executable, "-m", "rtctrl", "run", "--record", str(record), "--summary-json",
            str(tmp_path / "s.json")]
     for s in sets:
