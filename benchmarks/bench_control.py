@@ -405,7 +405,7 @@ from rtctrl import jit
 t1 = time.perf_counter()
 MpcProblem([[1, 0, 0, 0], [0, 1, 0, 0]], 4, 20, (1, 1), (1e-3,) * 4, solver="riccati")
 t2 = time.perf_counter()
-print(json.dumps(dict(jit.STARTUP["_riccati"], import_rtctrl_s=t1 - t0, first_problem_s=t2 - t1)))
+print(json.dumps(dict(jit.STARTUP["riccati_kernel"], import_rtctrl_s=t1 - t0, first_problem_s=t2 - t1)))
 """
 
 

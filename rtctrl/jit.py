@@ -7,6 +7,8 @@ and records what that cost. numba is imported only there. Not RT; the compiled f
 """
 from __future__ import annotations
 
+import hashlib
+import inspect
 import os
 import pickle
 import tempfile
@@ -41,21 +43,22 @@ def compiled(fn: Callable[..., Any], *warm_args: Any, calls: tuple[Callable[...,
     """``fn`` compiled by numba (``njit(cache=True, nogil=True, fastmath=False)``: IEEE arithmetic
     in the source's order, so the results are those of the Python function), once per process;
     the call ``fn(*warm_args)`` compiles it or loads it from :func:`cache_dir` now. Not RT.
-    ``calls``: the kernels ``fn`` calls by their global names (leaf kernels, calling no other),
-    compiled with it; the Python ``fn`` keeps calling their Python form. They must live in
-    ``fn``'s module: numba's cache checks only the source file of the function it caches, so a
-    caller in another file could keep running a stale compiled copy of a changed callee.
+    ``calls``: every kernel ``fn`` reaches by global name, its callees' callees included (one flat
+    tuple, from any module, their names distinct), compiled with it; the Python functions keep
+    calling each other's Python form. numba's cache checks only the source file of the function
+    it caches, so a kernel with ``calls`` is cached in a subfolder named by a digest of the
+    sources of every module involved (:func:`_calls_folder`): a changed callee anywhere gets a
+    fresh compile, never a stale copy.
     A cache folder that cannot be written gives a warning and no caching (numba would otherwise
     compile at every start silently); a damaged cache entry is compiled afresh (numba raises
     there instead of recompiling); either is in :data:`STARTUP` (``cache_problem``).
 
     Numba decides where a function's cache lives when the function is decorated, from
-    ``numba.config.CACHE_DIR``: it is set to :func:`cache_dir` for this decoration only.
+    ``numba.config.CACHE_DIR``: it is set for this decoration only.
     """
-    for callee in calls:
-        if callee.__module__ != fn.__module__:
-            raise ValueError(f"kernel {fn.__name__} calls {callee.__module__}.{callee.__name__}: a kernel may "
-                             f"call only kernels of its own module ({fn.__module__})")
+    names = [callee.__name__ for callee in calls]
+    if len(set(names)) != len(names) or fn.__name__ in names:
+        raise ValueError(f"kernel {fn.__name__}: the kernels it calls need distinct names, got {names}")
     if fn in _COMPILED:
         return _COMPILED[fn]
     t0 = time.perf_counter()
@@ -68,6 +71,8 @@ def compiled(fn: Callable[..., Any], *warm_args: Any, calls: tuple[Callable[...,
         warnings.warn(f"numba cache folder {where} is not usable ({problem}): the compiled kernels are "
                       "compiled again at every start; set NUMBA_CACHE_DIR to a writable folder", RuntimeWarning,
                       stacklevel=2)
+    elif calls:
+        where = where / _calls_folder((fn, *calls))
     config: Any = numba.config                                # CACHE_DIR is set at run time (untyped)
     saved = config.CACHE_DIR
     config.CACHE_DIR = str(where)
@@ -89,17 +94,33 @@ def compiled(fn: Callable[..., Any], *warm_args: Any, calls: tuple[Callable[...,
     return jitted
 
 
+def _calls_folder(kernels: tuple[Callable[..., Any], ...]) -> str:
+    """``calls-<digest>``: the first 16 hex digits of the SHA-256 of the source files of the
+    modules of ``kernels`` (sorted by path, each path and its bytes)."""
+    digest = hashlib.sha256()
+    for path in sorted({inspect.getfile(k) for k in kernels}):
+        digest.update(path.encode())
+        digest.update(Path(path).read_bytes())
+    return f"calls-{digest.hexdigest()[:16]}"
+
+
 def _jit(numba: Any, fn: Callable[..., Any], calls: tuple[Callable[..., Any], ...], cache: bool) -> Any:
-    """numba's dispatcher of ``fn``, its ``calls`` seen compiled through a copy of its globals."""
+    """numba's dispatcher of ``fn``; ``fn`` and each of its ``calls`` see the others compiled through a
+    copy of their own module's globals (numba resolves the names when it compiles, at the warm call)."""
     options = {"cache": cache, "nogil": True, "boundscheck": False, "fastmath": False}
-    if calls:
-        names = dict(fn.__globals__)
-        for callee in calls:
-            names[callee.__name__] = numba.njit(**options)(callee)
-        view = types.FunctionType(fn.__code__, names, fn.__name__, fn.__defaults__, fn.__closure__)
-        view.__qualname__, view.__module__, view.__doc__ = fn.__qualname__, fn.__module__, fn.__doc__
-        fn = view
-    return numba.njit(**options)(fn)
+    if not calls:
+        return numba.njit(**options)(fn)
+    bound: dict[str, Any] = {}
+    spaces = []
+    for kernel in (fn, *calls):
+        space = dict(kernel.__globals__)
+        view = types.FunctionType(kernel.__code__, space, kernel.__name__, kernel.__defaults__, kernel.__closure__)
+        view.__qualname__, view.__module__, view.__doc__ = kernel.__qualname__, kernel.__module__, kernel.__doc__
+        bound[kernel.__name__] = numba.njit(**options)(view)
+        spaces.append(space)
+    for space in spaces:
+        space.update((name, d) for name, d in bound.items() if name != fn.__name__)
+    return bound[fn.__name__]
 
 
 def _unwritable(folder: Path) -> str:

@@ -190,14 +190,20 @@ def test_default_controller_from_the_real_design_tracks_and_its_filters_stay_sta
     assert worst < 1.0
 
 
-def test_reference_window_from_the_table_and_past_it_are_the_same():
+@pytest.mark.parametrize("t_end", [None, 3.0])
+def test_reference_window_from_the_table_and_past_it_are_the_same(t_end):
+    """Bitwise the reference's own window (evaluated at each sample), in the table and past it, where the
+    cycle repeats the table's last rows; also with t_end (3 s) before the motion's end (6 s)."""
     cfg = config(kind="mpc")
+    if t_end is not None:
+        cfg = dataclasses.replace(cfg, trajectory=dataclasses.replace(cfg.trajectory, t_end=t_end))
     robot, ref = Robot(cfg.robot), Reference(cfg.trajectory)
     ctl = build_controller(cfg, _design(cfg))
     Ts = cfg.loop.period
     ctl.reset(robot.ik(ref.p0), 0.0)
     n_table = int(np.ceil(ref.t_end / Ts))
-    for k in (0, 1, 1700, n_table - 3, n_table + 30, 2 * n_table):
+    n_rest = int(np.ceil((ref.t0 + ref.T) / Ts))
+    for k in (0, 1, 1700, n_table - 3, n_table + 30, n_rest - 3, n_rest + 30, 2 * n_table, 2 * n_rest):
         p = ref.sample(k * Ts)[0]
         fb = SimpleNamespace(angle=robot.ik(p))
         ctl.estimator.reset(np.concatenate([p, np.zeros(2)]))

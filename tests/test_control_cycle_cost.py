@@ -193,3 +193,56 @@ def test_failed_solve_raises_without_fallback_and_falls_back_with_it(running):
             _solve_into(bare, bare.estimator.x_filt, u, None)
     finally:
         ctl.A[0, 0], bare.A[0, 0] = saved
+
+
+def _run_with_deadlines(cfg, ctl, steps: int, late_every: int):
+    """The closed loop of control_fixtures.simulate, every ``late_every``-th cycle given a deadline already
+    passed (the anytime fallback's case) and the others none."""
+    from drivers.base import Feedback
+    from rtctrl.model.disturbance import DisturbanceGenerator
+    from sim_hw.plant import Plant
+
+    Ts = cfg.loop.period
+    plant = Plant(ctl.robot, cfg.plant, Ts, DisturbanceGenerator(cfg.disturbance, Ts, 3), 3)
+    plant.reset(ctl.reference.p0)
+    fb = Feedback(4)
+    fb.angle[:] = plant.encoder_angles()
+    ctl.reset(fb.angle, 0.0)
+    recs = new_records(steps)
+    for k in range(steps):
+        fb.angle[:] = plant.encoder_angles()
+        ctl.deadline = -np.inf if k % late_every == late_every - 1 else np.inf
+        plant.step(ctl.update(k, fb, recs[k]))
+    return recs, ctl.estimator.x_pred.copy()
+
+
+@pytest.mark.parametrize("form", ["absolute", "deviation"])
+def test_the_compiled_cycle_gives_the_pieces_floats_bitwise(form):
+    """rtctrl.control.cycle.mpc_cycle calls the pieces' kernels in their order on the same arrays: a whole
+    closed-loop run of the disturbed S (u_max 0.04 N m, so the box binds in some cycles, which the pieces
+    finish; every 7th cycle past its deadline: the fallback) gives bitwise the records of the same
+    controller with the compiled cycle switched off (the pieces only)."""
+    import dataclasses
+
+    from control_fixtures import make
+
+    cfg = config(estimator_form=form)
+    cfg = dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, u_max=0.04))
+    gains = classical_gains(cfg)
+    fused, pieces = (make(cfg, gains) for _ in range(2))
+    assert fused._cycle is not None
+    pieces._cycle = None
+    calls = []
+    cycle = fused._cycle
+    fused._cycle = lambda *a: calls.append(1) or cycle(*a)
+    steps = 2500                                           # 1 s at rest, then the S's fastest part
+    a, xa = _run_with_deadlines(cfg, fused, steps, 7)
+    b, xb = _run_with_deadlines(cfg, pieces, steps, 7)
+    for f in FIELDS:
+        assert a[f].tobytes() == b[f].tobytes(), f
+    assert xa.tobytes() == xb.tobytes()
+    status = a["solver_status"]
+    assert (status == SolverStatus.FALLBACK).sum() == steps // 7
+    assert len(calls) == steps - steps // 7                # the compiled cycle ran whenever the solve fitted
+    at_box = np.isclose(np.abs(a["u"]).max(axis=1), 0.04, rtol=1e-12) & (status != SolverStatus.FALLBACK)
+    assert 0 < at_box.sum() < 0.5 * steps                   # some cycles finished by the pieces' limiter

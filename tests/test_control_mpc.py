@@ -180,7 +180,7 @@ def test_riccati_kernel_cache_dir_and_start_up(monkeypatch, tmp_path):
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "nb"))
     assert jit.cache_dir() == tmp_path / "nb"
     MpcProblem(C_POS, 4, 3, QY, (0.1,) * 4)
-    st = jit.STARTUP["_riccati"]
+    st = jit.STARTUP["riccati_kernel"]
     assert st["import_s"] >= 0.0 and st["load_s"] > 0.0 and st["cache_dir"]
 
 

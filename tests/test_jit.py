@@ -4,6 +4,7 @@ from __future__ import annotations
 import pytest
 
 from rtctrl import jit
+from rtctrl.model.kinematics import solve_sym2
 
 
 def _twice(x: float) -> float:
@@ -43,9 +44,38 @@ def test_a_kernel_calls_a_kernel_of_its_module_compiled(monkeypatch, tmp_path):
     assert any("_scaled_hypot" in p.name for p in (tmp_path / "numba").rglob("*.nbi"))   # cached
 
 
-def test_a_kernel_may_not_call_a_kernel_of_another_module():
-    """numba's cache checks only the caller's source file: a callee elsewhere could run stale; refused."""
-    from rtctrl.model.dynamics import terms_kernel
+def _solve(a: float) -> float:
+    x0, x1 = solve_sym2(a, 1.0, a, 1.0, 2.0)
+    return x0 + x1
 
-    with pytest.raises(ValueError, match=r"kernel _scaled_hypot calls rtctrl\.model\.dynamics\.terms_kernel"):
-        jit.compiled(_scaled_hypot, 3.0, 4.0, 2.0, calls=(terms_kernel,))
+
+def _sum_of_hypots(x: float, y: float) -> float:
+    return _scaled_hypot(x, y, 1.0) + _hypot(y, x)
+
+
+def test_callees_of_callees_and_of_other_modules_are_compiled_with_it(monkeypatch, tmp_path):
+    """A flat ``calls`` with a callee's own callee and a kernel of another module: every one compiled,
+    the results the interpreted ones; cached in a folder named by the modules' sources."""
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "numba"))
+    fn = jit.compiled(_sum_of_hypots, 3.0, 4.0, calls=(_scaled_hypot, _hypot))
+    assert fn(3.0, 4.0) == _sum_of_hypots(3.0, 4.0) == 10.0
+    assert jit.STARTUP["_sum_of_hypots"]["cache_dir"].startswith(str(tmp_path / "numba" / "calls-"))
+    two = jit.compiled(_solve, 2.0, calls=(solve_sym2,))
+    assert two(3.0) == _solve(3.0) == 0.75                    # (3 1; 1 3) x = (1, 2): x = (1/8, 5/8)
+    with pytest.raises(ValueError, match="distinct names"):
+        jit.compiled(_sum_of_hypots, 3.0, 4.0, calls=(_hypot, _hypot))
+
+
+def test_a_changed_callee_anywhere_changes_the_cache_folder(tmp_path, monkeypatch):
+    """numba checks only the caller's file: the digest folder covers every module involved, so editing
+    a callee in another file cannot leave a stale compiled caller in use."""
+    import importlib
+
+    (tmp_path / "kern_a.py").write_text("def leaf(x):\n    return x + 1.0\n")
+    (tmp_path / "kern_b.py").write_text("from kern_a import leaf\n\ndef top(x):\n    return 2.0 * leaf(x)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    a, b = importlib.import_module("kern_a"), importlib.import_module("kern_b")
+    before = jit._calls_folder((b.top, a.leaf))
+    assert jit._calls_folder((b.top, a.leaf)) == before
+    (tmp_path / "kern_a.py").write_text("def leaf(x):\n    return x + 2.0\n")
+    assert jit._calls_folder((b.top, a.leaf)) != before

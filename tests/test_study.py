@@ -27,6 +27,8 @@ from rtctrl.study.runner import run_study
 from rtctrl.study.runs import RunCache, RunData, execute
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the dask CLI (``dask scheduler`` / ``dask worker``) as modules of this interpreter
+DASK_CLI = (sys.executable, "-m")
 SHORT_YAML = """\
 trajectory: {t_start: 0.05, duration: 0.2, t_end: 0.3, amp_x: 0.0001, amp_y: 0.0002}
 disturbance: {window_start: 0.15, window_end: 0.2}
@@ -187,10 +189,12 @@ def test_localcluster_of_two_workers_writes_every_output(short_config, tmp_path)
 # --------------------------------------------------------------------------- dask CLI scheduler + worker
 @pytest.fixture
 def dask_cli_cluster(tmp_path):
-    """``dask scheduler`` and ``dask worker`` (1 process, 1 thread) as subprocesses on loopback."""
+    """``dask scheduler`` and ``dask worker`` (1 process, 1 thread) as subprocesses on loopback, run by the
+    interpreter under test (a ``dask`` found on PATH may belong to another environment, whose rtctrl
+    cannot read this one's task graphs)."""
     sched_file = tmp_path / "scheduler.json"
-    procs = [subprocess.Popen(["dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                               "--scheduler-file", str(sched_file)], cwd=ROOT,
+    procs = [subprocess.Popen([*DASK_CLI, "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", "0",
+                               "--no-dashboard", "--scheduler-file", str(sched_file)], cwd=ROOT,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
         deadline = time.monotonic() + 120
@@ -200,8 +204,8 @@ def dask_cli_cluster(tmp_path):
             time.sleep(0.2)
         address = json.loads(sched_file.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
-        procs.append(subprocess.Popen(["dask", "worker", "--scheduler-file", str(sched_file), "--nworkers", "1",
-                                       "--nthreads", "1", "--no-dashboard"], cwd=ROOT,
+        procs.append(subprocess.Popen([*DASK_CLI, "distributed.cli.dask_worker", "--scheduler-file", str(sched_file),
+                                       "--nworkers", "1", "--nthreads", "1", "--no-dashboard"], cwd=ROOT,
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         from distributed import Client
 

@@ -11,9 +11,10 @@ Every controller runs the same cycle (:meth:`EstimatingController.update`)::
 
 and writes y, xhat (= x̂_{k|k}), r (= r_k), u_r, u_a, u, solver_status, sqrt_j into the
 cycle record. :meth:`update` is RT-safe (preallocated arrays; numpy/LAPACK and the compiled
-kernels (the MPC's Riccati recursion, :func:`keep_plan`), compiled or loaded when the controller
-is made, before its first cycle). Whether the estimate stays plausible is judged by the loop's
-supervisor from the record (y, xhat).
+kernels, compiled or loaded when the controller is made, before its first cycle). The MPC
+kinds with the ``riccati`` solver and the box on the first move run the whole cycle as one
+compiled call (:mod:`rtctrl.control.cycle`), the same floats. Whether the estimate stays
+plausible is judged by the loop's supervisor from the record (y, xhat).
 
 Why so few numpy calls per cycle: on length-4 arrays a numpy call costs ~1-6 µs of Python and
 dispatch, about what the compiled kernels of the cycle cost; scalars are checked in plain float
@@ -29,24 +30,28 @@ import numpy as np
 
 from rtctrl.budget import TimeBudget
 from rtctrl.control.base import Controller
+from rtctrl.control.cycle import DONE, compiled_cycle, keep_plan
 from rtctrl.control.estimator import Estimator
 from rtctrl.control.ha_laws import AttenuationController, ReferenceLaw
 from rtctrl.control.mpc import MpcProblem
 from rtctrl.control.torque_limits import TorqueLimiter, saturate
 from rtctrl.errors import ControlError
+from rtctrl.model.kinematics import as_vector4
 from rtctrl.record import SolverStatus
 
 C_POS = np.hstack([np.eye(2), np.zeros((2, 2))])   # y = C x: the tool position
+_OPTIMAL = int(SolverStatus.OPTIMAL)
 
 
 class EstimatingController(Controller):
     """Common cycle of the model-based controllers; subclasses implement :meth:`_law`.
 
     ``robot`` provides ``fk(theta)`` and ``sdc_discrete_into(x, Ts, A, B)``; ``reference``
-    provides ``positions(t)``, ``window_into(k, N, Ts, out)`` (r_{k+1..k+N}), ``t_end``;
+    provides ``positions(t)``, ``t0``, ``T`` (motion start and duration) and ``t_end``;
     ``window`` = N + 1 samples r_k..r_{k+N} are used per cycle. :meth:`reset` tabulates
-    r_k = positions(k Ts) up to t_end (+ the window) once, so a cycle only slices the table;
-    past the table the window is evaluated per cycle (same values).
+    r_k = positions(k Ts) once, past both t_end and the motion's end plus two windows, so a
+    cycle only slices the table: beyond it the reference is at rest (tau = 1 exactly) and the
+    window is the table's last ``window`` rows, the same floats.
     """
 
     def __init__(self, kind: str, robot: Any, reference: Any, Ts: float, estimator: Estimator,
@@ -61,8 +66,9 @@ class EstimatingController(Controller):
         self.A = np.zeros((n, n))
         self.B = np.zeros((n, 4))
         self.R = np.zeros((window, 2))
-        self._Rbuf = self.R
-        self._table = np.zeros((0, 2))
+        self._window = window
+        self._table = np.zeros((window, 2))
+        self._last = 0                      # first row of the table's last window (at rest)
         self.u = np.zeros(4)
         self.u_r = np.zeros(4)
         self.u_a = np.zeros(4)
@@ -80,8 +86,11 @@ class EstimatingController(Controller):
         self._x0[:2] = self.robot.fk(np.asarray(theta0, dtype=float))
         self._x0[2:] = 0.0
         self.estimator.reset(self._x0)
-        n = int(np.ceil(float(self.reference.t_end) / self.Ts)) + self._Rbuf.shape[0] + 1
-        self._table = self.reference.positions(np.arange(n) * self.Ts)
+        ref, w = self.reference, self._window
+        t_rest = max(float(ref.t_end), float(ref.t0) + float(ref.T))
+        n = int(np.ceil(t_rest / self.Ts)) + 2 * w + 1   # the last w rows >= one period past the motion
+        self._table = ref.positions(np.arange(n) * self.Ts)
+        self._last = n - w
         self.u[:] = self.u_r[:] = self.u_a[:] = 0.0
         self.periods = 0
         self._reset_law()
@@ -92,27 +101,27 @@ class EstimatingController(Controller):
         y = self.robot.fk(fb.angle)
         x = est.correct(y)
         self.robot.sdc_discrete_into(est.linearisation_point, self.Ts, self.A, self.B)
-        w = self._Rbuf.shape[0]
-        if 0 <= k <= self._table.shape[0] - w:
-            self.R = self._table[k:k + w]                       # r_k .. r_{k+N}, a view
-        else:
-            self.R = self._Rbuf
-            self.reference.window_into(k - 1, w, self.Ts, self.R)
+        start = k if k < self._last else self._last          # beyond the table: at rest
+        self.R = self._table[start:start + self._window]        # r_k .. r_{k+N}, a view
         self._law(x, y)
         est.predict(self.A, self.B, self.u, self.u_r)
         if rec is not None:
-            if rec is not self._rec:
-                self._bind(rec)
-            v_y, v_x, v_r, v_ur, v_ua, v_u, v_status, v_sj = self._views
-            v_y[...] = y
-            v_x[...] = x
-            v_r[...] = self.R[0]
-            v_ur[...] = self.u_r
-            v_ua[...] = self.u_a
-            v_u[...] = self.u
-            v_status[...] = self.status
-            v_sj[...] = self.sqrt_j
+            self._record(rec, y, x)
         return self.u
+
+    def _record(self, rec: Any, y: np.ndarray, x: np.ndarray) -> None:
+        """The cycle's fields into the record ``rec``. RT-safe."""
+        if rec is not self._rec:
+            self._bind(rec)
+        v_y, v_x, v_r, v_ur, v_ua, v_u, v_status, v_sj = self._views
+        v_y[...] = y
+        v_x[...] = x
+        v_r[...] = self.R[0]
+        v_ur[...] = self.u_r
+        v_ua[...] = self.u_a
+        v_u[...] = self.u
+        v_status[...] = self.status
+        v_sj[...] = self.sqrt_j
 
     def _bind(self, rec: Any) -> None:
         """Views of the fields update() writes in the cycle record ``rec`` (a structured scalar of
@@ -216,6 +225,15 @@ class AnytimeSolve:
         if self.fallback is None:
             return
         self._keep(U, first, u_max, A, B, x, self._U, self._A, self._B, self._xp)
+        self.kept(k)
+
+    def keep_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(U, A, B, x̂) keep buffers of :func:`keep_plan`, for a kernel that keeps the plan itself
+        (:func:`~rtctrl.control.cycle.mpc_cycle`, which then calls :meth:`kept`)."""
+        return self._U, self._A, self._B, self._xp
+
+    def kept(self, k: int) -> None:
+        """The keep buffers hold the plan solved at period ``k``. RT-safe."""
         self._k0, self._j = k, 0
 
     def follow(self, k: int, x: np.ndarray, r: np.ndarray, out: np.ndarray) -> None:
@@ -237,36 +255,6 @@ class AnytimeSolve:
         out += moves[j]
 
 
-def keep_plan(U: np.ndarray, first: np.ndarray, u_max: float, A: np.ndarray, B: np.ndarray, x: np.ndarray,
-              U_keep: np.ndarray, A_keep: np.ndarray, B_keep: np.ndarray, x_keep: np.ndarray) -> None:
-    """The plan as applied into the keep buffers: U_keep (Nm,) = U (Nm,) clipped to ±u_max, its first
-    m entries = ``first`` (m,); A_keep, B_keep, x_keep = copies of A (n,n), B (n,m), x̂ (n,). Compiled
-    by :class:`AnytimeSolve` (one call for what were six numpy calls on small arrays). ValueError on
-    mismatched shapes (compiled without bounds checks: it must not write past a buffer). Scalar loops
-    only: numba compiles them in a fraction of the time of array slice assignments."""
-    m = first.shape[0]
-    n, mb = B.shape
-    if (U.shape[0] != U_keep.shape[0] or U.shape[0] < m or A.shape[0] != n or A.shape[1] != n
-            or A_keep.shape[0] != n or A_keep.shape[1] != n or B_keep.shape[0] != n or B_keep.shape[1] != mb
-            or x.shape[0] != n or x_keep.shape[0] != n):
-        raise ValueError("keep_plan: mismatched shapes (U and U_keep (Nm,), Nm >= m; A, B, x as their keep buffers)")
-    for i in range(m):
-        U_keep[i] = first[i]
-    for i in range(m, U.shape[0]):                            # the order of np.minimum, then np.maximum
-        v = U[i]
-        if v > u_max:
-            v = u_max
-        if v < -u_max:
-            v = -u_max
-        U_keep[i] = v
-    for i in range(n):
-        for j in range(n):
-            A_keep[i, j] = A[i, j]
-        for j in range(mb):
-            B_keep[i, j] = B[i, j]
-        x_keep[i] = x[i]
-
-
 class MpcController(EstimatingController):
     """Conventional / tuned MPC (eqs. 23-29) or modified MPC with reference H_a control (31-41).
 
@@ -283,12 +271,52 @@ class MpcController(EstimatingController):
         self.problem = problem
         self.limiter = limiter
         self.anytime = AnytimeSolve(fallback, estimator.n, problem.m, problem.N)
+        self.A, self.B = problem.model                    # one model: the problem's stays current
+        self._fits: bool | None = None          # the cycle's anytime decision, when update() made it
+        self._y = np.zeros(C_POS.shape[0])
+        self._cycle = None
+        ric = problem.riccati
+        if ric is not None and limiter.limits == "first_move" and getattr(robot, "compiled", False):
+            self._head = (3, *robot.kernel_arrays(), *estimator.kernel_arrays()[:8], self.Ts, self.A, self.B)
+            wy, qy, qd, qu, kx, kr, wk, huu = ric.kernel_arrays()
+            self._tail = (wy, qy, qd, qu, kx, kr, wk, problem.U, huu, self.u_max, fallback is not None,
+                          *self.anytime.keep_arrays(), self._y, self.u, self.u_r, *estimator.kernel_arrays()[8:])
+            home = robot.kernel_arrays()[0][:, 3].copy()
+            own = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in (*self._head, self.R, *self._tail))
+            self._cycle = compiled_cycle((home, *own))   # warmed on copies: the state is untouched
+
+    def update(self, k: int, fb: Any, rec: Any) -> np.ndarray:
+        """The cycle (module docstring); with the ``riccati`` solver and the box on the first move as
+        one compiled call (:mod:`rtctrl.control.cycle`), the pieces finishing a cycle that call
+        stops in (the same floats either way). RT-safe."""
+        if self._cycle is None:
+            return super().update(k, fb, rec)
+        t0 = self.now()
+        self._fits = self.anytime.fits(t0, self.deadline)
+        if not self._fits:
+            return super().update(k, fb, rec)
+        start = k if k < self._last else self._last
+        self.R = self._table[start:start + self._window]
+        code, J = self._cycle(as_vector4(fb.angle, "fk: drive angles theta"), *self._head, self.R, *self._tail)
+        if code != DONE:                       # the pieces redo the cycle (their stages are idempotent
+            return super().update(k, fb, rec)  # until predict, which the kernel has not run)
+        self._fits = None
+        self.periods += 1
+        anytime = self.anytime
+        if anytime.fallback is not None:
+            anytime.kept(self.periods)
+        self.status, self.sqrt_j = _OPTIMAL, math.sqrt(J)
+        anytime.took(self.now() - t0)
+        if rec is not None:
+            self._record(rec, self._y, self.estimator.x_filt)
+        return self.u
 
     def _reset_law(self) -> None:
         self.anytime.reset()
 
     def _law(self, x: np.ndarray, y: np.ndarray) -> None:
-        if _solve_into(self, x, self.u, None):
+        fits, self._fits = self._fits, None
+        if _solve_into(self, x, self.u, None, fits):
             self.u_r[:] = self.u
             return
         self.fallback_law(x, self.u)
@@ -302,12 +330,14 @@ class MpcController(EstimatingController):
         self.status, self.sqrt_j = int(SolverStatus.FALLBACK), 0.0
 
 
-def _solve_into(ctl: Any, x: np.ndarray, u: np.ndarray, offset: np.ndarray | None) -> bool:
+def _solve_into(ctl: Any, x: np.ndarray, u: np.ndarray, offset: np.ndarray | None,
+                fits: bool | None = None) -> bool:
     """The MPC's limited first move into ``u`` (status, sqrt_j set) when the solve fits before
-    the controller's deadline and succeeds; False otherwise (nothing applied). RT-safe."""
+    the controller's deadline (``fits``: decided already this cycle; None: decide now) and
+    succeeds; False otherwise (nothing applied). RT-safe."""
     anytime = ctl.anytime
     t0 = ctl.now()
-    if not anytime.fits(t0, ctl.deadline):
+    if not (anytime.fits(t0, ctl.deadline) if fits is None else fits):
         return False
     pb = ctl.problem
     try:

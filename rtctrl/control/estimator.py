@@ -86,6 +86,13 @@ class Estimator:
         """Where to evaluate A_k, B_k this cycle: x̂_{k|k} (absolute) or x*_k (deviation)."""
         return self.x_filt if self.form == "absolute" else self.x_nom
 
+    def kernel_arrays(self) -> tuple:
+        """(C, G, H, x_pred, nu, x_filt, x_nom, deviation, t, w): what :func:`correct_kernel` and
+        :func:`predict_kernel` take, for a kernel that calls them (:mod:`rtctrl.control.cycle`); the
+        estimator's own arrays (the kernel updates the estimate in place)."""
+        return (self.C, self.G, self.H, self.x_pred, self.nu, self.x_filt, self.x_nom, self._deviation,
+                self._t, self._w)
+
     def correct(self, y: np.ndarray) -> np.ndarray:
         """Measurement update with y_k (p,); returns x̂_{k|k} (a view). RT-safe."""
         self._correct(self.C, self.G, self.x_pred, y, self.nu, self.x_filt)

@@ -405,8 +405,8 @@ class MpcProblem:
         self._red_ok = False
         self._ne_built = False                                # H of this cycle factored
         self._ne_grad = False                                 # g of this cycle formed
-        self._A = np.empty((n, n))
-        self._B = np.empty((n, m))
+        self._A = np.zeros((n, n))
+        self._B = np.zeros((n, m))
         self._x = np.empty(n)
         self._R = np.empty((N + 1, p))
         self._e1 = np.empty(N * p)
@@ -415,6 +415,18 @@ class MpcProblem:
         self._E = np.zeros((self.nu, m))
         self._E[np.arange(m), np.arange(m)] = 1.0
         self.sqrt_j = 0.0
+
+    @property
+    def model(self) -> tuple[np.ndarray, np.ndarray]:
+        """The problem's own (A (n, n), B (n, m)) of the last :meth:`build`: a caller that evaluates the
+        model into them (the MPC controller) makes its build a no-op copy and keeps them current when
+        it solves without :meth:`build` (:mod:`rtctrl.control.cycle`)."""
+        return self._A, self._B
+
+    @property
+    def riccati(self) -> RiccatiProblem | None:
+        """The ``riccati`` solver's problem (None with another solver)."""
+        return self._ric
 
     def build(self, A: np.ndarray, B: np.ndarray) -> None:
         """Prediction matrices (and, for cholesky, the factored H) for this cycle's (A_k, B_k). RT-safe."""

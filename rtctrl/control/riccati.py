@@ -42,7 +42,7 @@ from rtctrl.errors import ControlError
 from rtctrl.jit import compiled
 
 
-def _riccati(A: np.ndarray, B: np.ndarray, x: np.ndarray, R: np.ndarray, Wy: np.ndarray,
+def riccati_kernel(A: np.ndarray, B: np.ndarray, x: np.ndarray, R: np.ndarray, Wy: np.ndarray,
              qy: np.ndarray, qd: np.ndarray, qu: np.ndarray, Kx: np.ndarray, Kr: np.ndarray,
              wk: np.ndarray, U: np.ndarray, Huu0: np.ndarray) -> float:
     """The kernel (module docstring): U (N·m,) and H_uu of step 0 (m, m) into the outputs;
@@ -202,18 +202,18 @@ def _riccati(A: np.ndarray, B: np.ndarray, x: np.ndarray, R: np.ndarray, Wy: np.
 
 
 def work_size(n: int, m: int, p: int, N: int) -> int:
-    """Floats of the kernel's scratch ``wk`` (the slices at the top of :func:`_riccati`)."""
+    """Floats of the kernel's scratch ``wk`` (the slices at the top of :func:`riccati_kernel`)."""
     nm, rho = n + m, p + 2 * m
     return 2 * n * nm + rho * nm + N * rho + 2 * nm * nm + N * m * nm + n * n + n + 2 * nm + m
 
 
 def kernel() -> Callable[..., float]:
-    """The compiled :func:`_riccati` (:func:`rtctrl.jit.compiled`: numba ``njit(cache=True)``, its
+    """The compiled :func:`riccati_kernel` (:func:`rtctrl.jit.compiled`: numba ``njit(cache=True)``, its
     on-disk cache in :func:`rtctrl.jit.cache_dir`), made once per process; the first call compiles
-    (cold cache) or loads the machine code (warm cache), its cost in ``rtctrl.jit.STARTUP["_riccati"]``.
+    (cold cache) or loads the machine code (warm cache), its cost in ``rtctrl.jit.STARTUP["riccati_kernel"]``.
     Not RT."""
     n, m, p, N = 4, 4, 2, 2                                   # one call: compile or load, then run
-    return compiled(_riccati, np.eye(n), np.eye(n, m), np.zeros(n), np.zeros((N + 1, p)), np.eye(p, n),
+    return compiled(riccati_kernel, np.eye(n), np.eye(n, m), np.zeros(n), np.zeros((N + 1, p)), np.eye(p, n),
                     np.ones(p), np.ones(m), np.ones(m), np.zeros((m, n)), np.zeros((m, p)),
                     np.zeros(work_size(n, m, p, N)), np.zeros(N * m), np.zeros((m, m)))
 
@@ -248,6 +248,11 @@ class RiccatiProblem:
         # one call with this problem's own buffers: any specialisation is made now, not in a cycle
         self._fn(np.eye(n), np.zeros((n, m)), np.zeros(n), np.zeros((N + 1, p)), self._Wy, self._qy, self._qd,
                  self._qu, self._Kx, self._Kr, self._wk, np.zeros(N * m), self.first_hessian)
+
+    def kernel_arrays(self) -> tuple:
+        """(Wy, qy, qd, qu, Kx, Kr, wk, first_hessian): the problem's arguments of :func:`riccati_kernel`
+        after A, B, x, R (and before U), for a kernel that calls it (:mod:`rtctrl.control.cycle`)."""
+        return self._Wy, self._qy, self._qd, self._qu, self._Kx, self._Kr, self._wk, self.first_hessian
 
     def solve(self, A: np.ndarray, B: np.ndarray, x: np.ndarray, R: np.ndarray, U: np.ndarray) -> float:
         """Optimum for (A (n,n), B (n,m)), x̂_k (n,), R (N+1, p) = r_k..r_{k+N} into U (Nm,);

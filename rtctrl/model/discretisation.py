@@ -16,7 +16,7 @@ followed by s doubling steps E(2t) = E^2, Phi1(2t) = Phi1 (I + E),
 Phi2(2t) = 2 Phi2 + Phi1^2 done on the (alpha, beta) pairs. Tested against
 :func:`zoh_expm` (scipy.linalg.expm of the 8x8 block matrix) to ~1e-13.
 
-:func:`sdc_blocks`, :func:`_mul` and :func:`sdc_zoh_into` are kernels (:mod:`rtctrl.jit`): plain
+:func:`sdc_blocks`, :func:`mul_pair` and :func:`sdc_zoh_into` are kernels (:mod:`rtctrl.jit`): plain
 Python that numba compiles with the same IEEE operations in the same order, so the compiled
 and the interpreted forms give the same floats (tests/test_discretisation_compiled.py).
 """
@@ -59,7 +59,7 @@ def sdc_blocks(t: tuple) -> tuple:
             ixy * t[8] + iyy * t[9], ixy * t[10] + iyy * t[11], ixy * t[12] + iyy * t[13], ixy * t[14] + iyy * t[15])
 
 
-def _mul(a: tuple[float, float], b: tuple[float, float], t: float, d: float) -> tuple[float, float]:
+def mul_pair(a: tuple[float, float], b: tuple[float, float], t: float, d: float) -> tuple[float, float]:
     """(a0 I + a1 X)(b0 I + b1 X) = (a0 b0 - d a1 b1) I + (a0 b1 + a1 b0 + t a1 b1) X."""
     return a[0] * b[0] - d * a[1] * b[1], a[0] * b[1] + a[1] * b[0] + t * a[1] * b[1]
 
@@ -69,7 +69,7 @@ def sdc_zoh_into(terms: tuple, T: float, A_out: np.ndarray, B_out: np.ndarray) -
     floats of :func:`sdc_blocks`) over the period T (s) into A_out (4, 4) and B_out (4, 4)
     (float64, C-contiguous: the layout the compiled kernel is made for; another one makes numba
     compile a new one at its first call). A kernel (:func:`compiled_zoh` compiles it with
-    :func:`sdc_blocks` and :func:`_mul`); RT-safe: scalar arithmetic plus element writes into
+    :func:`sdc_blocks` and :func:`mul_pair`); RT-safe: scalar arithmetic plus element writes into
     the preallocated outputs (the Horner coefficients are the constant :data:`_S2_COEF`).
     """
     fh = sdc_blocks(terms)
@@ -96,10 +96,10 @@ def sdc_zoh_into(terms: tuple, T: float, A_out: np.ndarray, B_out: np.ndarray) -
     u1 = (1.0 - d * u2[1], u2[0] + t * u2[1])          # S1 = I + X S2
     e = (1.0 - d * u1[1], u1[0] + t * u1[1])           # E = I + X S1
     for _ in range(s):
-        sq = _mul(u1, u1, t, d)
+        sq = mul_pair(u1, u1, t, d)
         u2 = (2.0 * u2[0] + sq[0], 2.0 * u2[1] + sq[1])
-        u1 = _mul(u1, (1.0 + e[0], e[1]), t, d)
-        e = _mul(e, e, t, d)
+        u1 = mul_pair(u1, (1.0 + e[0], e[1]), t, d)
+        e = mul_pair(e, e, t, d)
     # back to matrices: (alpha I + beta X) with X = tau F; Phi1 = tau S1, Phi2 = tau^2 S2
     ea, eb = e[0], e[1] * tau
     p1a, p1b = tau * u1[0], tau * tau * u1[1]
@@ -126,7 +126,7 @@ def compiled_zoh() -> Callable[[tuple, float, np.ndarray, np.ndarray], None]:
     from rtctrl.jit import compiled
 
     return compiled(sdc_zoh_into, (0.0, 1.0, 0.0, 1.0) + (0.0,) * 12, 1e-3, np.zeros((4, 4)), np.zeros((4, 4)),
-                    calls=(sdc_blocks, _mul))
+                    calls=(sdc_blocks, mul_pair))
 
 
 def zoh_expm(A_c: np.ndarray, B_c: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:

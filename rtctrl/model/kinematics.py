@@ -240,7 +240,7 @@ class Kinematics:
         if self._fk is None:
             self._fk = self._kernel(fk_kernel, self._kernel_legs[:, 3].copy(), 3, self._kernel_legs, self._kernel_k,
                                     calls=(solve_sym2,))
-        t = _vector4(theta, "fk: drive angles theta")
+        t = as_vector4(theta, "fk: drive angles theta")
         status, px, py = self._fk(t, iterations, self._kernel_legs, self._kernel_k)
         if status:
             raise SingularPoseError(f"fk: drive angles theta = {np.round(t, 6).tolist()} rad "
@@ -298,7 +298,7 @@ class Kinematics:
             self._tool_velocity = self._kernel(tool_velocity_kernel, 0.0, 0.0, np.zeros(4), self._kernel_legs,
                                                self._kernel_k, calls=(leg_kernel, solve_sym2))
         px, py = float(p[0]), float(p[1])
-        status, vx, vy = self._tool_velocity(px, py, _vector4(theta_dot, "tool_velocity: drive rates theta_dot"),
+        status, vx, vy = self._tool_velocity(px, py, as_vector4(theta_dot, "tool_velocity: drive rates theta_dot"),
                                              self._kernel_legs, self._kernel_k)
         if status:
             self.legs_scalar(px, py)                   # raises the detailed error
@@ -353,7 +353,7 @@ class Kinematics:
 # compiled results are bitwise those of the interpreted kernel and of that method (tested in
 # tests/test_kinematics_compiled.py).
 
-def _vector4(a: Any, what: str) -> np.ndarray:
+def as_vector4(a: Any, what: str) -> np.ndarray:
     """``a`` as the C-contiguous float64 (4,) array the kernels are compiled for (``a`` itself when it
     is one: no copy); raises :class:`ModelError` naming ``what`` for another shape. A read-only
     array (e.g. ``np.frombuffer``) is another numba type: its first call compiles a second
@@ -369,8 +369,8 @@ def leg_kernel(px: float, py: float, i: int, legs: np.ndarray, k: np.ndarray) ->
     """Leg i of :meth:`Kinematics.legs_scalar` at the pose (px, py) m: (status, cos theta, sin theta,
     cos psi, sin psi, sin beta, cos beta), status 0; 1 (the rest 0) where the leg is out of reach,
     2 where it is singular (|sin beta| < sin_beta_min). Scalar, no allocation. The same leg
-    arithmetic is inline in :mod:`rtctrl.model.dynamics`' kernels: a kernel may call only kernels
-    of its own file (:func:`rtctrl.jit.compiled`), and the bitwise tests tie the copies together."""
+    arithmetic is inline in :mod:`rtctrl.model.dynamics`' kernels (written when a kernel could call
+    only kernels of its own file); the bitwise tests tie the copies together."""
     l1, l2, c0, c1 = k[0], k[1], k[2], k[3]
     dx, dy = px - legs[i, 0], py - legs[i, 1]
     r2 = dx * dx + dy * dy

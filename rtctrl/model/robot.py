@@ -34,6 +34,18 @@ class Robot(Dynamics):
         super().__init__(params)
         self._zoh: Callable[..., None] | None = None   # sdc_zoh_into, compiled at the first sdc_discrete_into()
 
+    @property
+    def compiled(self) -> bool:
+        """Whether this model runs its compiled kernels (False in a pickled copy: their Python source)."""
+        return self._compile
+
+    def kernel_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(legs (4, 4), kinematic constants, dynamic constants): the constant arrays the compiled kernels
+        take (``legs, k`` of :func:`~rtctrl.model.kinematics.fk_kernel`, ``legs, c`` of
+        :func:`~rtctrl.model.dynamics.terms_kernel`), for a kernel that calls them
+        (:mod:`rtctrl.control.cycle`). The model's own arrays: read only."""
+        return self._kernel_legs, self._kernel_k, self._kernel_c
+
     # ------------------------------------------------------------------ helpers
     @staticmethod
     def _state(x: np.ndarray) -> tuple[float, float, float, float]:
