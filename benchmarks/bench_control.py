@@ -400,18 +400,18 @@ P99_TARGET_US = 150.0   # issue 12: default controller p99 on a quiet machine
 _STARTUP_PROBE = """
 import json, time
 t0 = time.perf_counter()
-from rtctrl.control.mpc import MpcProblem
-from rtctrl import jit
+from rtctrl import config, jit
+from rtctrl.assembly import build_controller
 t1 = time.perf_counter()
-MpcProblem([[1, 0, 0, 0], [0, 1, 0, 0]], 4, 20, (1, 1), (1e-3,) * 4, solver="riccati")
+build_controller(config.load(None, []))
 t2 = time.perf_counter()
-print(json.dumps(dict(jit.STARTUP["riccati_kernel"], import_rtctrl_s=t1 - t0, first_problem_s=t2 - t1)))
+print(json.dumps(dict(kernels=jit.STARTUP, import_rtctrl_s=t1 - t0, controller_s=t2 - t1)))
 """
 
 
 def startup_cost() -> list[dict]:
-    """Start-up of the compiled Riccati kernel in fresh interpreters: a cold numba cache (an empty
-    NUMBA_CACHE_DIR: compile), then the same directory warm (load). [{import_s, load_s, ...}] x 2."""
+    """Start-up of the default controller's compiled kernels in fresh interpreters: a cold numba cache
+    (an empty NUMBA_CACHE_DIR: compile), then the same directory warm (load). [{kernels, ...}] x 2."""
     import json
     import os
     import subprocess
@@ -428,11 +428,14 @@ def startup_cost() -> list[dict]:
 
 
 def startup_text() -> str:
-    """One paragraph: the kernel's start-up, cold and warm cache."""
+    """One paragraph: the kernels' start-up (all of it before the first cycle), cold and warm cache."""
     cold, warm = startup_cost()
-    return ("riccati kernel start-up (fresh interpreter, MpcProblem(solver='riccati') made before the first cycle): "
-            f"import numba {cold['import_s']:.2f} s; cold cache (compile) {cold['load_s']:.2f} s, "
-            f"warm cache (load) {warm['load_s']:.2f} s (cache hit: {warm['cached']})")
+    per = ", ".join(f"{name} {st['load_s']:.1f}" for name, st in cold["kernels"].items())
+    return ("kernel start-up of the default controller (fresh interpreter, build_controller(), all before the "
+            f"first cycle): cold cache (compile) {sum(st['load_s'] for st in cold['kernels'].values()):.1f} s "
+            f"({per} s), controller made in {cold['controller_s']:.1f} s; warm cache (load) "
+            f"{sum(st['load_s'] for st in warm['kernels'].values()):.2f} s, controller made in "
+            f"{warm['controller_s']:.1f} s (all cache hits: {all(st['cached'] for st in warm['kernels'].values())})")
 
 
 def main() -> int:

@@ -106,13 +106,19 @@ def _calls_folder(kernels: tuple[Callable[..., Any], ...]) -> str:
 
 def _jit(numba: Any, fn: Callable[..., Any], calls: tuple[Callable[..., Any], ...], cache: bool) -> Any:
     """numba's dispatcher of ``fn``; ``fn`` and each of its ``calls`` see the others compiled through a
-    copy of their own module's globals (numba resolves the names when it compiles, at the warm call)."""
+    copy of their own module's globals (numba resolves the names when it compiles, at the warm call).
+    A callee this process has compiled already is linked as it is (its machine code, from its own
+    cache): only the rest is compiled afresh."""
     options = {"cache": cache, "nogil": True, "boundscheck": False, "fastmath": False}
     if not calls:
         return numba.njit(**options)(fn)
     bound: dict[str, Any] = {}
     spaces = []
     for kernel in (fn, *calls):
+        known = _COMPILED.get(kernel) if kernel is not fn else None
+        if known is not None:
+            bound[kernel.__name__] = known
+            continue
         space = dict(kernel.__globals__)
         view = types.FunctionType(kernel.__code__, space, kernel.__name__, kernel.__defaults__, kernel.__closure__)
         view.__qualname__, view.__module__, view.__doc__ = kernel.__qualname__, kernel.__module__, kernel.__doc__

@@ -354,14 +354,17 @@ def _slow_solve_run(cfg, gains, slow, follow_plan=True):
     if not follow_plan:
         ctl.anytime.N = 0                  # no plan to follow: every fallback is the static law
     clock = SimulatedClock()
-    solve = ctl.problem.solve
 
-    def timed_solve(x, R):
-        if slow[0] <= clock.now() < slow[1]:
-            clock.advance(3 * cfg.loop.period)
-        return solve(x, R)
+    def slowed(fn):
+        def timed(*args):
+            if slow[0] <= clock.now() < slow[1]:
+                clock.advance(3 * cfg.loop.period)
+            return fn(*args)
+        return timed
 
-    ctl.problem.solve = timed_solve
+    ctl.problem.solve = slowed(ctl.problem.solve)       # the solve of the pieces
+    assert ctl._cycle is not None                       # ... and the compiled cycle's (rtctrl.control.cycle)
+    ctl._cycle = slowed(ctl._cycle)
     drives = parts.drives()
     sink = ArraySink(parts.n_cycles)
     try:

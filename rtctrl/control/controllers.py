@@ -30,7 +30,7 @@ import numpy as np
 
 from rtctrl.budget import TimeBudget
 from rtctrl.control.base import Controller
-from rtctrl.control.cycle import DONE, compiled_cycle, keep_plan
+from rtctrl.control.cycle import FK_FAILED, MODEL_FAILED, SOLVED, compiled_cycle, keep_plan
 from rtctrl.control.estimator import Estimator
 from rtctrl.control.ha_laws import AttenuationController, ReferenceLaw
 from rtctrl.control.mpc import MpcProblem
@@ -66,7 +66,7 @@ class EstimatingController(Controller):
         self.A = np.zeros((n, n))
         self.B = np.zeros((n, 4))
         self.R = np.zeros((window, 2))
-        self._window = window
+        self._window_rows = window
         self._table = np.zeros((window, 2))
         self._last = 0                      # first row of the table's last window (at rest)
         self.u = np.zeros(4)
@@ -86,7 +86,7 @@ class EstimatingController(Controller):
         self._x0[:2] = self.robot.fk(np.asarray(theta0, dtype=float))
         self._x0[2:] = 0.0
         self.estimator.reset(self._x0)
-        ref, w = self.reference, self._window
+        ref, w = self.reference, self._window_rows
         t_rest = max(float(ref.t_end), float(ref.t0) + float(ref.T))
         n = int(np.ceil(t_rest / self.Ts)) + 2 * w + 1   # the last w rows >= one period past the motion
         self._table = ref.positions(np.arange(n) * self.Ts)
@@ -101,16 +101,24 @@ class EstimatingController(Controller):
         y = self.robot.fk(fb.angle)
         x = est.correct(y)
         self.robot.sdc_discrete_into(est.linearisation_point, self.Ts, self.A, self.B)
-        start = k if k < self._last else self._last          # beyond the table: at rest
-        self.R = self._table[start:start + self._window]        # r_k .. r_{k+N}, a view
+        self._window(k)
         self._law(x, y)
-        est.predict(self.A, self.B, self.u, self.u_r)
-        if rec is not None:
-            self._record(rec, y, x)
-        return self.u
+        return self._finish(rec, y, x)
 
-    def _record(self, rec: Any, y: np.ndarray, x: np.ndarray) -> None:
-        """The cycle's fields into the record ``rec``. RT-safe."""
+    def _window(self, k: int) -> None:
+        """R = r_k .. r_{k+N}, a view of the table (beyond it: its last rows, at rest). RT-safe."""
+        start = k if k < self._last else self._last
+        self.R = self._table[start:start + self._window_rows]
+
+    def _finish(self, rec: Any, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The estimator's prediction with the cycle's u, then :meth:`_record`; returns u. RT-safe."""
+        self.estimator.predict(self.A, self.B, self.u, self.u_r)
+        return self._record(rec, y, x)
+
+    def _record(self, rec: Any, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """The cycle's fields into the record ``rec`` (None: no record); returns u. RT-safe."""
+        if rec is None:
+            return self.u
         if rec is not self._rec:
             self._bind(rec)
         v_y, v_x, v_r, v_ur, v_ua, v_u, v_status, v_sj = self._views
@@ -122,6 +130,7 @@ class EstimatingController(Controller):
         v_u[...] = self.u
         v_status[...] = self.status
         v_sj[...] = self.sqrt_j
+        return self.u
 
     def _bind(self, rec: Any) -> None:
         """Views of the fields update() writes in the cycle record ``rec`` (a structured scalar of
@@ -282,6 +291,8 @@ class MpcController(EstimatingController):
             self._tail = (wy, qy, qd, qu, kx, kr, wk, problem.U, huu, self.u_max, fallback is not None,
                           *self.anytime.keep_arrays(), self._y, self.u, self.u_r, *estimator.kernel_arrays()[8:])
             home = robot.kernel_arrays()[0][:, 3].copy()
+            x0 = np.concatenate([robot.fk(home), np.zeros(2)])   # compiles (or loads) the model's kernels
+            robot.sdc_discrete_into(x0, self.Ts, np.zeros((4, 4)), np.zeros((4, 4)))  # first: linked as they are
             own = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in (*self._head, self.R, *self._tail))
             self._cycle = compiled_cycle((home, *own))   # warmed on copies: the state is untouched
 
@@ -295,31 +306,34 @@ class MpcController(EstimatingController):
         self._fits = self.anytime.fits(t0, self.deadline)
         if not self._fits:
             return super().update(k, fb, rec)
-        start = k if k < self._last else self._last
-        self.R = self._table[start:start + self._window]
+        self._window(k)
         code, J = self._cycle(as_vector4(fb.angle, "fk: drive angles theta"), *self._head, self.R, *self._tail)
-        if code != DONE:                       # the pieces redo the cycle (their stages are idempotent
-            return super().update(k, fb, rec)  # until predict, which the kernel has not run)
+        if code == FK_FAILED or code == MODEL_FAILED:   # the pieces redo the cycle (idempotent up to
+            return super().update(k, fb, rec)           # where it stopped) and raise the detailed error
         self._fits = None
         self.periods += 1
         anytime = self.anytime
+        x = self.estimator.x_filt
+        if code == SOLVED:                     # the pieces apply the plan: limiter or fallback
+            self._apply(x, _solve_into(self, x, self.u, None, True, (J, t0)))
+            return self._finish(rec, self._y, x)
         if anytime.fallback is not None:
             anytime.kept(self.periods)
         self.status, self.sqrt_j = _OPTIMAL, math.sqrt(J)
         anytime.took(self.now() - t0)
-        if rec is not None:
-            self._record(rec, self._y, self.estimator.x_filt)
-        return self.u
+        return self._record(rec, self._y, x)
 
     def _reset_law(self) -> None:
         self.anytime.reset()
 
     def _law(self, x: np.ndarray, y: np.ndarray) -> None:
         fits, self._fits = self._fits, None
-        if _solve_into(self, x, self.u, None, fits):
-            self.u_r[:] = self.u
-            return
-        self.fallback_law(x, self.u)
+        self._apply(x, _solve_into(self, x, self.u, None, fits))
+
+    def _apply(self, x: np.ndarray, solved: bool) -> None:
+        """u = the limited plan's first move (``solved``) or the fallback's; u_r = u. RT-safe."""
+        if not solved:
+            self.fallback_law(x, self.u)
         self.u_r[:] = self.u
 
     def fallback_law(self, x: np.ndarray, out: np.ndarray) -> None:
@@ -331,18 +345,22 @@ class MpcController(EstimatingController):
 
 
 def _solve_into(ctl: Any, x: np.ndarray, u: np.ndarray, offset: np.ndarray | None,
-                fits: bool | None = None) -> bool:
+                fits: bool | None = None, solved: tuple[float, float] | None = None) -> bool:
     """The MPC's limited first move into ``u`` (status, sqrt_j set) when the solve fits before
     the controller's deadline (``fits``: decided already this cycle; None: decide now) and
-    succeeds; False otherwise (nothing applied). RT-safe."""
+    succeeds; False otherwise (nothing applied). ``solved`` = (J*, start time) of the plan the
+    compiled cycle solved into ``ctl.problem`` (no build and solve here). RT-safe."""
     anytime = ctl.anytime
-    t0 = ctl.now()
+    t0 = ctl.now() if solved is None else solved[1]
     if not (anytime.fits(t0, ctl.deadline) if fits is None else fits):
         return False
     pb = ctl.problem
     try:
-        pb.build(ctl.A, ctl.B)
-        U, sj = pb.solve(x, ctl.R)
+        if solved is None:
+            pb.build(ctl.A, ctl.B)
+            U, sj = pb.solve(x, ctl.R)
+        else:
+            U, sj = pb.solved(solved[0])
         first = U[:4]
         if anytime.fallback is not None and not (math.isfinite(sj) and all(map(math.isfinite, first.tolist()))):
             return False

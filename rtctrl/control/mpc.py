@@ -73,7 +73,7 @@ from numpy.typing import ArrayLike
 from scipy.linalg import lapack
 
 from rtctrl.control.condensed import CondensedProblem, powers_into, problem_shape
-from rtctrl.control.riccati import RiccatiProblem
+from rtctrl.control.riccati import RiccatiProblem, sqrt_cost
 from rtctrl.errors import ControlError
 
 SOLVERS = ("riccati", "cholesky", "qr", "reduced")
@@ -467,6 +467,12 @@ class MpcProblem:
         _residuals(red.pred, self.K_r if self.modified else None, x, R, self._e1, self._e2,
                    self.U)                                    # U as scratch: the solve overwrites it
         self.sqrt_j = red.solve(self._e1, self._e2, self.U)
+        return self.U, self.sqrt_j
+
+    def solved(self, J: float) -> tuple[np.ndarray, float]:
+        """:meth:`solve`'s result for a plan the compiled cycle solved into :attr:`U` with the
+        ``riccati`` kernel (J* = ``J``; :mod:`rtctrl.control.cycle`), raising as :meth:`solve`. RT-safe."""
+        self.sqrt_j = sqrt_cost(J)
         return self.U, self.sqrt_j
 
     def _condensed(self) -> CondensedProblem:

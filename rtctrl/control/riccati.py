@@ -257,9 +257,13 @@ class RiccatiProblem:
     def solve(self, A: np.ndarray, B: np.ndarray, x: np.ndarray, R: np.ndarray, U: np.ndarray) -> float:
         """Optimum for (A (n,n), B (n,m)), x̂_k (n,), R (N+1, p) = r_k..r_{k+N} into U (Nm,);
         returns sqrt(J*). RT-safe."""
-        J = self._fn(A, B, x, R, self._Wy, self._qy, self._qd, self._qu, self._Kx, self._Kr, self._wk, U,
-                     self.first_hessian)
-        if J < 0.0:                                           # NaN passes: the caller checks U, sqrt(J)
-            raise ControlError("MPC Riccati recursion: H_uu not positive definite or not finite (a non-finite "
-                               "model A, B, or q_u = 0 where B does not act on the outputs)")
-        return math.sqrt(J)                                   # = float(np.sqrt(J)) (IEEE sqrt), NaN included
+        return sqrt_cost(self._fn(A, B, x, R, self._Wy, self._qy, self._qd, self._qu, self._Kx, self._Kr, self._wk,
+                                  U, self.first_hessian))
+
+
+def sqrt_cost(J: float) -> float:
+    """sqrt(J*) of the kernel's result ``J``; ControlError where it reports failure (J < 0). RT-safe."""
+    if J < 0.0:                                               # NaN passes: the caller checks U, sqrt(J)
+        raise ControlError("MPC Riccati recursion: H_uu not positive definite or not finite (a non-finite "
+                           "model A, B, or q_u = 0 where B does not act on the outputs)")
+    return math.sqrt(J)                                       # = float(np.sqrt(J)) (IEEE sqrt), NaN included
