@@ -59,7 +59,8 @@ def compiled(fn: Callable[..., Any], *warm_args: Any, calls: tuple[Callable[...,
     names = [callee.__name__ for callee in calls]
     if len(set(names)) != len(names) or fn.__name__ in names:
         raise ValueError(f"kernel {fn.__name__}: the kernels it calls need distinct names, got {names}")
-    if fn in _COMPILED:
+    if fn in _COMPILED:                 # the warm call all the same: these arguments' types made now
+        _COMPILED[fn](*warm_args)
         return _COMPILED[fn]
     t0 = time.perf_counter()
     import numba
@@ -72,7 +73,12 @@ def compiled(fn: Callable[..., Any], *warm_args: Any, calls: tuple[Callable[...,
                       "compiled again at every start; set NUMBA_CACHE_DIR to a writable folder", RuntimeWarning,
                       stacklevel=2)
     elif calls:
-        where = where / _calls_folder((fn, *calls))
+        try:
+            where = where / _calls_folder((fn, *calls))
+        except OSError as exc:          # no source to digest (a .pyc-only install): no cache, said so
+            problem = f"the kernels' sources cannot be read: {exc.strerror or exc}"
+            warnings.warn(f"kernel {fn.__name__}: {problem}; it is compiled again at every start",
+                          RuntimeWarning, stacklevel=2)
     config: Any = numba.config                                # CACHE_DIR is set at run time (untyped)
     saved = config.CACHE_DIR
     config.CACHE_DIR = str(where)
@@ -124,8 +130,14 @@ def _jit(numba: Any, fn: Callable[..., Any], calls: tuple[Callable[..., Any], ..
         view.__qualname__, view.__module__, view.__doc__ = kernel.__qualname__, kernel.__module__, kernel.__doc__
         bound[kernel.__name__] = numba.njit(**options)(view)
         spaces.append(space)
+    python = {k.__name__: k for k in (fn, *calls)}
     for space in spaces:
-        space.update((name, d) for name, d in bound.items() if name != fn.__name__)
+        for name, d in bound.items():
+            if name != fn.__name__:
+                if space.get(name, python[name]) is not python[name]:
+                    raise ValueError(f"kernel {fn.__name__}: {name} names something else in a module of its "
+                                     f"calls ({space.get('__name__')}): rename one of them")
+                space[name] = d
     return bound[fn.__name__]
 
 

@@ -234,6 +234,7 @@ def test_the_compiled_cycle_gives_the_pieces_floats_bitwise(form):
     pieces._cycle = None
     calls = []
     cycle = fused._cycle
+    signatures = len(cycle.signatures)                      # all made before the first cycle
     fused._cycle = lambda *a: calls.append(1) or cycle(*a)
     steps = 2500                                           # 1 s at rest, then the S's fastest part
     a, xa = _run_with_deadlines(cfg, fused, steps, 7)
@@ -241,8 +242,17 @@ def test_the_compiled_cycle_gives_the_pieces_floats_bitwise(form):
     for f in FIELDS:
         assert a[f].tobytes() == b[f].tobytes(), f
     assert xa.tobytes() == xb.tobytes()
+    assert len(cycle.signatures) == signatures              # no compile inside a cycle
     status = a["solver_status"]
     assert (status == SolverStatus.FALLBACK).sum() == steps // 7
     assert len(calls) == steps - steps // 7                # the compiled cycle ran whenever the solve fitted
     at_box = np.isclose(np.abs(a["u"]).max(axis=1), 0.04, rtol=1e-12) & (status != SolverStatus.FALLBACK)
     assert 0 < at_box.sum() < 0.5 * steps                   # some cycles finished by the pieces' limiter
+
+
+def test_a_negative_reference_index_is_refused_by_name(running):
+    """k < 0 has no reference window (the table starts at k = 0): a clear error, never a short window read
+    past its end by the compiled cycle."""
+    ctl, _ = running
+    with pytest.raises(ControlError, match=r"reference index k = -1: must be >= 0"):
+        ctl.update(-1, SimpleNamespace(angle=ctl.robot.ik(ctl.reference.p0)), None)

@@ -79,3 +79,19 @@ def test_a_changed_callee_anywhere_changes_the_cache_folder(tmp_path, monkeypatc
     assert jit._calls_folder((b.top, a.leaf)) == before
     (tmp_path / "kern_a.py").write_text("def leaf(x):\n    return x + 2.0\n")
     assert jit._calls_folder((b.top, a.leaf)) != before
+
+
+def test_a_callee_name_taken_by_another_global_of_a_module_is_refused(tmp_path, monkeypatch):
+    """The callees are bound by name into every callee module's globals: where that name already means
+    something else there, binding it would change what that module's kernel calls; refused."""
+    import importlib
+
+    (tmp_path / "kern_c.py").write_text("def helper(x):\n    return 3.0 * x\n")
+    (tmp_path / "kern_d.py").write_text("helper = 5.0\n\ndef leaf(x):\n    return x + helper\n")
+    (tmp_path / "kern_e.py").write_text("from kern_c import helper\nfrom kern_d import leaf\n\n"
+                                        "def top(x):\n    return leaf(x) + helper(x)\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "numba"))
+    c, d, e = (importlib.import_module(m) for m in ("kern_c", "kern_d", "kern_e"))
+    with pytest.raises(ValueError, match=r"helper names something else in a module of its calls \(kern_d\)"):
+        jit.compiled(e.top, 1.0, calls=(d.leaf, c.helper))

@@ -107,6 +107,8 @@ class EstimatingController(Controller):
 
     def _window(self, k: int) -> None:
         """R = r_k .. r_{k+N}, a view of the table (beyond it: its last rows, at rest). RT-safe."""
+        if k < 0:
+            raise ControlError(f"reference index k = {k}: must be >= 0 (0 at reset())")
         start = k if k < self._last else self._last
         self.R = self._table[start:start + self._window_rows]
 
@@ -186,7 +188,8 @@ class AnytimeSolve:
     offline design certifies, and the plan keeps the MPC's preview of the reference (the
     static law's K_r lags by mm). Past the plan's horizon (or before any solve) the static
     law u = K_x x̂ + K_r r_k runs. Both cost
-    a few µs. The solve's duration is measured online (:class:`~rtctrl.budget.TimeBudget`).
+    a few µs. The solve's duration is measured online (:class:`~rtctrl.budget.TimeBudget`): with the
+    compiled cycle (:mod:`rtctrl.control.cycle`) the whole cycle's, decided at the cycle's start.
     With a simulated clock no time passes inside a cycle, so the solve always runs (offline
     runs are deterministic).
     """
@@ -223,7 +226,7 @@ class AnytimeSolve:
         return False
 
     def took(self, seconds: float) -> None:
-        """Account one solve's duration. RT-safe."""
+        """Account one solve's duration (the compiled cycle's: the whole cycle's). RT-safe."""
         self.budget.observe(seconds)
 
     def remember(self, k: int, x: np.ndarray, A: np.ndarray, B: np.ndarray, U: np.ndarray,
@@ -285,7 +288,8 @@ class MpcController(EstimatingController):
         self._y = np.zeros(C_POS.shape[0])
         self._cycle = None
         ric = problem.riccati
-        if ric is not None and limiter.limits == "first_move" and getattr(robot, "compiled", False):
+        if (ric is not None and limiter.limits == "first_move" and limiter.u_max == self.u_max
+                and getattr(robot, "compiled", False)):
             self._head = (3, *robot.kernel_arrays(), *estimator.kernel_arrays()[:8], self.Ts, self.A, self.B)
             wy, qy, qd, qu, kx, kr, wk, huu = ric.kernel_arrays()
             self._tail = (wy, qy, qd, qu, kx, kr, wk, problem.U, huu, self.u_max, fallback is not None,
@@ -293,8 +297,9 @@ class MpcController(EstimatingController):
             home = robot.kernel_arrays()[0][:, 3].copy()
             x0 = np.concatenate([robot.fk(home), np.zeros(2)])   # compiles (or loads) the model's kernels
             robot.sdc_discrete_into(x0, self.Ts, np.zeros((4, 4)), np.zeros((4, 4)))  # first: linked as they are
-            own = tuple(a.copy() if isinstance(a, np.ndarray) else a for a in (*self._head, self.R, *self._tail))
-            self._cycle = compiled_cycle((home, *own))   # warmed on copies: the state is untouched
+            own = tuple(a.copy(order="K") if isinstance(a, np.ndarray) else a
+                        for a in (*self._head, self.R, *self._tail))
+            self._cycle = compiled_cycle((home, *own))   # warmed on copies (same layouts): the state untouched
 
     def update(self, k: int, fb: Any, rec: Any) -> np.ndarray:
         """The cycle (module docstring); with the ``riccati`` solver and the box on the first move as
@@ -319,7 +324,8 @@ class MpcController(EstimatingController):
             return self._finish(rec, self._y, x)
         if anytime.fallback is not None:
             anytime.kept(self.periods)
-        self.status, self.sqrt_j = _OPTIMAL, math.sqrt(J)
+        self.status = _OPTIMAL
+        self.sqrt_j = self.problem.sqrt_j = math.sqrt(J)
         anytime.took(self.now() - t0)
         return self._record(rec, self._y, x)
 

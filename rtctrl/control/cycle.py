@@ -4,7 +4,7 @@
 the first move runs its cycle (the controllers module docstring) through :func:`mpc_cycle`:
 the kernels the pieces run one by one (:func:`~rtctrl.model.kinematics.fk_kernel`, the
 estimator's :func:`~rtctrl.control.estimator.correct_kernel`, the model terms and their ZOH,
-the Riccati recursion, :func:`~rtctrl.control.controllers.keep_plan`,
+the Riccati recursion, :func:`keep_plan`,
 :func:`~rtctrl.control.estimator.predict_kernel`), called in the same order on the same
 arrays, so its floats are the pieces' bitwise (tested over whole closed-loop runs). What it
 saves is the Python between them: each piece is a call into numba (~2-3 µs of dispatch and
@@ -116,7 +116,8 @@ def mpc_cycle(theta: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.n
 
 def compiled_cycle(warm_args: tuple[Any, ...]) -> Callable[..., tuple[int, float]]:
     """:func:`mpc_cycle` compiled with :data:`KERNELS` (:func:`rtctrl.jit.compiled`), once per process,
-    warmed with ``warm_args`` (the controller's own arrays: any specialisation is made now). Not RT."""
+    warmed with ``warm_args`` (copies of the controller's own arrays, their layouts kept: any
+    specialisation is made now, also for a second controller in the process). Not RT."""
     from rtctrl.jit import compiled
 
     return compiled(mpc_cycle, *warm_args, calls=KERNELS)

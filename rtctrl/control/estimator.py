@@ -59,8 +59,9 @@ class Estimator:
 
         self.C = np.array(C, dtype=float)
         p, n = self.C.shape
-        self.H = np.array(H, dtype=float).reshape(n, p)
-        self.G = np.array(G, dtype=float).reshape(n, p)
+        # C-contiguous (scipy's gains come Fortran-ordered): the layout every kernel is warmed with
+        self.H = np.ascontiguousarray(np.array(H, dtype=float).reshape(n, p))
+        self.G = np.ascontiguousarray(np.array(G, dtype=float).reshape(n, p))
         self.form = form
         self.n, self.p = n, p
         self.x_pred = np.zeros(n)      # x̂_{k|k-1} (absolute coordinates in both forms)

@@ -420,7 +420,8 @@ class MpcProblem:
     def model(self) -> tuple[np.ndarray, np.ndarray]:
         """The problem's own (A (n, n), B (n, m)) of the last :meth:`build`: a caller that evaluates the
         model into them (the MPC controller) makes its build a no-op copy and keeps them current when
-        it solves without :meth:`build` (:mod:`rtctrl.control.cycle`)."""
+        it solves without :meth:`build` (:mod:`rtctrl.control.cycle`, which sets :attr:`U` and
+        :attr:`sqrt_j`; :meth:`qp_data` is for ``limits = horizon``, where that cycle never runs)."""
         return self._A, self._B
 
     @property
