@@ -95,3 +95,21 @@ def test_a_callee_name_taken_by_another_global_of_a_module_is_refused(tmp_path, 
     c, d, e = (importlib.import_module(m) for m in ("kern_c", "kern_d", "kern_e"))
     with pytest.raises(ValueError, match=r"helper names something else in a module of its calls \(kern_d\)"):
         jit.compiled(e.top, 1.0, calls=(d.leaf, c.helper))
+
+
+def _thrice_hypot(x: float, y: float) -> float:
+    return 3.0 * _hypot(x, y)
+
+
+def test_kernels_whose_sources_cannot_be_read_compile_without_cache(monkeypatch, tmp_path):
+    """No source to digest (e.g. an install of .pyc files only): a warning, no cache, the kernel works."""
+    def unreadable(kernels):
+        raise FileNotFoundError(2, "No such file or directory")
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "numba"))
+    monkeypatch.setattr(jit, "_calls_folder", unreadable)
+    with pytest.warns(RuntimeWarning, match=r"kernel _thrice_hypot: the kernels' sources cannot be read"):
+        fn = jit.compiled(_thrice_hypot, 3.0, 4.0, calls=(_hypot,))
+    assert fn(3.0, 4.0) == 15.0
+    assert jit.STARTUP["_thrice_hypot"]["cache_problem"].startswith("the kernels' sources cannot be read")
+    assert not list((tmp_path / "numba").rglob("*_thrice_hypot*"))
