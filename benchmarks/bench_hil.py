@@ -110,6 +110,9 @@ class _NullPlant:
     def drive_velocities(self):
         return np.zeros(4)
 
+    def restart_disturbance(self):
+        """No disturbance here."""
+
 
 class _MemoryBus(can.BusABC):
     """One end of an in-process bus pair without copies: what one end sends, the other receives.

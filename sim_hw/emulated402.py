@@ -483,9 +483,10 @@ class Emulated402Drives:
     """``len(node_ids)`` emulated CiA 402 drives on one python-can channel, sharing ``plant``.
 
     Node ``node_ids[i]`` drives plant drive ``i``. ``plant`` needs ``step(u)``,
-    ``encoder_angles()``, ``drive_velocities()``, ``applied_torque`` (the
-    :class:`sim_hw.plant.Plant` interface). Serve the bus with :meth:`start`
-    (own thread) or :meth:`poll` (caller's thread); not both at once.
+    ``encoder_angles()``, ``drive_velocities()``, ``applied_torque`` and ``restart_disturbance()``
+    (called once, when every node is first OPERATION ENABLED): the :class:`sim_hw.plant.Plant`
+    interface. Serve the bus with :meth:`start` (own thread) or :meth:`poll` (caller's thread);
+    not both at once.
     ``clock`` drives the heartbeat producers and the self-protection timers (tests pass a
     simulated clock). ``sync_time`` (s) is the CPU time of the last SYNC handling (plant step
     included). ``reactions`` holds the latest self-protection reactions as
@@ -518,6 +519,7 @@ class Emulated402Drives:
         self._sync_cob = pr.COB_SYNC
         self.nodes: list[EmulatedDrive] = []
         self.nodes = [EmulatedDrive(self, nid, i, od_kwargs) for i, nid in enumerate(node_ids)]
+        self._enabled_once = False               # all nodes OPERATION ENABLED once: Plant.restart_disturbance
         self._by_id = {d.node_id: d for d in self.nodes}
         self._index_cob_ids()
         self._u = np.zeros(len(self.nodes))
@@ -744,6 +746,9 @@ class Emulated402Drives:
                 if f is not None:
                     d.fault(*f, now)
             u[d.index] = d.torque_command()
+        if not self._enabled_once and all(d.state == S402.OPERATION_ENABLED for d in self.nodes):
+            self._enabled_once = True            # the disturbance's time starts with the run
+            self.plant.restart_disturbance()
         self.plant.step(u)
         angles = self.plant.encoder_angles()
         velocities = self.plant.drive_velocities()

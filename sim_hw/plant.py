@@ -75,7 +75,21 @@ class Plant:
         self.k = 0
         self.applied_torque = np.zeros(4)
         self._rng = np.random.default_rng(self.seed)
+        self._k0 = 0                                         # the disturbance's and the noise's step 0
         self._window_k0 = -_WINDOW                           # no window of steps drawn yet
+        self._draw_noise()
+
+    def restart_disturbance(self) -> None:
+        """Restart the disturbance and the encoder noise here, as :meth:`reset` starts them: their
+        step 0 (the disturbance's window, its realization, the noise stream) is now. The drive
+        backends call it when the drives are first enabled, so that a run's disturbance is the same
+        draw on the same time axis as the trajectory, however many feedback-only cycles (the
+        start-up gate) ran before. A no-op at step 0. Not RT."""
+        if self.k == self._k0:
+            return
+        self._k0 = self.k
+        self._rng = np.random.default_rng(self.seed)
+        self._window_k0 = self.k - _WINDOW                   # the current window is of the old origin
         self._draw_noise()
 
     @property
@@ -159,7 +173,7 @@ class Plant:
             self._wa: list[list[float]] = [[0.0, 0.0]] * _WINDOW
             self._wy: np.ndarray | None = None
         else:
-            w = d.samples(k, _WINDOW)
+            w = d.samples(k - self._k0, _WINDOW)
             self._wa = (d.cfg.sigma_a * w[:, :2]).tolist()         # per step [ax, ay] as floats
             self._wy = d.cfg.sigma_y * w[:, 2:4]
 

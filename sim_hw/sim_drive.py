@@ -45,6 +45,7 @@ class SimDriveSet(DriveSet):
         #: periods a command is held at most (the drives' command timeout); None = for ever
         self.hold_periods = hold_periods
         self._held = 0           # periods the current command has been held
+        self._enabled_once = False
 
     @classmethod
     def open(cls, settings: DrivesConfig, wiring: DriveWiring) -> SimDriveSet:
@@ -64,6 +65,9 @@ class SimDriveSet(DriveSet):
         self._status(S402.SWITCH_ON_DISABLED)
 
     def _activate(self) -> None:
+        if not self._enabled_once:            # the disturbance's time starts with the run (Plant.restart_disturbance)
+            self._enabled_once = True
+            self.plant.restart_disturbance()
         self._status(S402.OPERATION_ENABLED)
 
     def _deactivate(self) -> None:

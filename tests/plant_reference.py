@@ -88,7 +88,7 @@ class ReferencePlant(Plant):
         theta = self.true.ik(p)
         d = self.disturbance
         if d is not None:
-            w = d.sample(self.k)
+            w = d.sample(self.k - self._k0)
             theta = theta + self.true.drive_jacobian(p) @ (d.cfg.sigma_y * w[2:4])
         if self._enc_noise is not None:
             theta = theta + self._enc_noise

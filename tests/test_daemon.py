@@ -57,8 +57,8 @@ def _operation_enabled(statusword: int) -> bool:
 
 def test_hil_run_completes_the_trajectory_and_tracks_like_the_sim_backend(tmp_path):
     # both daemons at once: two cores, and the loops do not share anything. Without the random
-    # disturbance: its realization over the motion shifts with the cycles the start-up gate ran (wall
-    # time), a few % of the RMS from run to run; without it both runs are deterministic
+    # disturbance both runs are deterministic: it starts at the enable (the same draw in both), but the
+    # robot drifts under it during the start-up gate, whose length is wall time
     calm = [*SHORT, "disturbance.enabled=false"]
     hil = _start(_cmd(HIL, tmp_path / "hil.json", sets=calm))
     sim = _start(_cmd(DEFAULT, tmp_path / "sim.json", sets=calm))

@@ -147,3 +147,56 @@ def test_drive_velocities_and_reset_errors():
     assert np.allclose(plant.drive_velocities(), fd, rtol=1e-6, atol=1e-12)
     with pytest.raises(UnreachablePoseError, match="leg 3"):
         plant.reset(np.array([0.2, 0.15]))
+
+
+def _disturbance_seen(plant: Plant, steps: int) -> np.ndarray:
+    """Per step the disturbance and noise the plant applies: sigma_a w_a, sigma_y w_y, the encoder noise."""
+    out = []
+    for _ in range(steps):
+        out.append(np.r_[plant._w_a, plant._w_y, plant._enc_noise])
+        plant.step(np.zeros(4))
+    return np.array(out)
+
+
+def test_the_disturbance_restarts_at_the_first_enable_whatever_ran_before():
+    """The sim drives restart the plant's disturbance and noise when first enabled: after 317 feedback-only
+    cycles (a start-up gate; not a multiple of the 128-step window) the run sees bitwise the draw, on the
+    same time axis (the gain window included), of a run enabled at once; later enables change nothing."""
+    import drivers
+    from drivers.base import DriveState, DriveWiring
+    from drivers.settings import DrivesConfig
+
+    dcfg = DisturbanceConfig(window_start=0.5, window_end=0.7)        # the gain window inside the 500 steps
+    seen = []
+    for gate in (0, 317):
+        plant = Plant(Robot(), PlantConfig(encoder_noise=1e-4), TS, DisturbanceGenerator(dcfg, TS, seed=7), seed=3)
+        plant.reset(np.zeros(2))
+        drives = drivers.open_drives(DrivesConfig(), DriveWiring(period=TS, torque_limit=0.5,
+                                                                 plant_factory=lambda p=plant: p))
+        drives.configure()
+        for _ in range(gate):
+            drives.read()
+        drives.activate()
+        assert drives.state == DriveState.ACTIVE
+        seen.append(_disturbance_seen(drives.plant, 500))
+        drives.deactivate()
+        drives.activate()                                              # a second enable: no restart
+        origin = max(gate - 1, 0)                                      # the first read steps nothing
+        assert drives.plant._k0 == origin and drives.plant.k == origin + 500
+        drives.shutdown()
+    assert seen[0].tobytes() == seen[1].tobytes()
+    in_window = slice(int(0.5 / TS), int(0.7 / TS))
+    assert np.abs(seen[0][in_window, :2]).mean() > 3 * np.abs(seen[0][:int(0.5 / TS), :2]).mean()   # the gain
+
+
+def test_restarting_the_disturbance_at_step_0_changes_nothing():
+    """Offline runs enable at step 0: there the restart is a no-op (their results stay bitwise)."""
+    def seen(restart: bool) -> np.ndarray:
+        plant = Plant(Robot(), PlantConfig(encoder_noise=1e-4), TS,
+                      DisturbanceGenerator(DisturbanceConfig(), TS, seed=7), seed=3)
+        plant.reset(np.zeros(2))
+        if restart:
+            plant.restart_disturbance()
+        return _disturbance_seen(plant, 300)
+
+    assert seen(True).tobytes() == seen(False).tobytes()
