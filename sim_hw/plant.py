@@ -84,9 +84,7 @@ class Plant:
         step 0 (the disturbance's window, its realization, the noise stream) is now. The drive
         backends call it when the drives are first enabled, so that a run's disturbance is the same
         draw on the same time axis as the trajectory, however many feedback-only cycles (the
-        start-up gate) ran before. A no-op at step 0. Not RT."""
-        if self.k == self._k0:
-            return
+        start-up gate) ran before. At step 0 it changes nothing (tested). Not RT."""
         self._k0 = self.k
         self._rng = np.random.default_rng(self.seed)
         self._window_k0 = self.k - _WINDOW                   # the current window is of the old origin

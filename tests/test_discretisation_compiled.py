@@ -11,21 +11,18 @@ from __future__ import annotations
 
 import dataclasses
 import pickle
-import subprocess
 import sys
-import types
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from baseline_source import baseline_module
 from rtctrl import config
 from rtctrl.errors import ModelError
 from rtctrl.model import Robot
 from rtctrl.model.discretisation import compiled_zoh, sdc_blocks, sdc_zoh_into, zoh_expm
 from rtctrl.model.dynamics import terms_kernel
 
-REPO = Path(__file__).resolve().parents[1]
 #: the revision before the compiled discretisation: its Python ``_blocks`` + ``zoh_into`` is the oracle
 BASELINE = "fc90e2c"
 
@@ -34,24 +31,13 @@ BASELINE = "fc90e2c"
 def baseline_robot() -> type:
     """:data:`BASELINE`'s ``Robot`` class (its robot.py and discretisation.py from git, on this
     tree's model terms, which the issue leaves as they are)."""
-    sources = {}
-    for path in ("rtctrl/model/discretisation.py", "rtctrl/model/robot.py"):
-        try:
-            sources[path] = subprocess.run(["git", "-C", str(REPO), "show", f"{BASELINE}:{path}"], check=True,
-                                           capture_output=True, text=True).stdout
-        except (OSError, subprocess.CalledProcessError):
-            pytest.skip(f"revision {BASELINE} not in this checkout (a shallow clone)")
-    old_disc = types.ModuleType("baseline_discretisation")
-    exec(compile(sources["rtctrl/model/discretisation.py"], f"{BASELINE}:discretisation.py", "exec"),
-         old_disc.__dict__)
+    old_disc = baseline_module(BASELINE, "rtctrl/model/discretisation.py", "baseline_discretisation")
     here = sys.modules["rtctrl.model.discretisation"]
     sys.modules["rtctrl.model.discretisation"] = old_disc        # what the old robot.py imports
     try:
-        namespace: dict = {"__name__": "baseline_robot"}
-        exec(compile(sources["rtctrl/model/robot.py"], f"{BASELINE}:robot.py", "exec"), namespace)
+        return baseline_module(BASELINE, "rtctrl/model/robot.py", "baseline_robot").Robot
     finally:
         sys.modules["rtctrl.model.discretisation"] = here
-    return namespace["Robot"]
 
 
 def _terms(rng: np.random.Generator, scale: float) -> tuple:

@@ -2,8 +2,8 @@
 :meth:`Kinematics.tool_velocity` (``tool_velocity_kernel`` with ``leg_kernel``).
 
 Each kernel is checked three ways: compiled against the same function interpreted (bitwise),
-against the Python methods it replaced (:func:`old_fk`, :func:`old_tool_velocity`, kept here
-as they were at fc90e2c: bitwise), and against independent routes (IK round trip and loop
+against the Python methods it replaced (``Kinematics.fk``, ``Kinematics.tool_velocity`` of
+:data:`BASELINE`, read from git: bitwise), and against independent routes (IK round trip and loop
 closure, the least-squares optimality of FK on noisy angles, G v = theta_dot and the normal
 equations / an SVD least-squares solve for the tool velocity). No timing is asserted here.
 """
@@ -15,64 +15,21 @@ import pickle
 import numpy as np
 import pytest
 
+from baseline_source import baseline_module
 from rtctrl.errors import ModelError, SingularPoseError, UnreachablePoseError
 from rtctrl.jit import compiled
 from rtctrl.model.dynamics import Dynamics
-from rtctrl.model.kinematics import Kinematics, fk_kernel, leg_kernel, solve_sym2, tool_velocity_kernel
+from rtctrl.model.kinematics import Kinematics, fk_kernel, leg_kernel, tool_velocity_kernel
 
 
-def old_fk(kin: Kinematics, theta: np.ndarray, iterations: int = 3) -> np.ndarray:
-    """``Kinematics.fk`` as it was in Python (the reference)."""
-    l1, l2 = kin.l1, kin.l2
-    bx = [0.0] * 4
-    by = [0.0] * 4
-    for i, leg in enumerate(kin._legs):
-        t = float(theta[i])
-        bx[i] = leg[0] + l1 * math.cos(t)
-        by[i] = leg[1] + l1 * math.sin(t)
-    n00 = n01 = n11 = r0 = r1 = 0.0
-    q1 = bx[0] * bx[0] + by[0] * by[0]
-    for i in range(1, 4):
-        ax, ay = 2.0 * (bx[i] - bx[0]), 2.0 * (by[i] - by[0])
-        rhs = bx[i] * bx[i] + by[i] * by[i] - q1
-        n00 += ax * ax
-        n01 += ax * ay
-        n11 += ay * ay
-        r0 += ax * rhs
-        r1 += ay * rhs
-    if not n00 * n11 - n01 * n01 > 1e-12 * (n00 + n11) ** 2:
-        raise SingularPoseError(f"fk: drive angles theta = {np.round(np.asarray(theta, float), 6).tolist()} rad "
-                                f"put the elbows on one line; the tool position is not determined")
-    px, py = solve_sym2(n00, n01, n11, r0, r1)
-    for _ in range(iterations):
-        h00 = h01 = h11 = g0 = g1 = 0.0
-        for i in range(4):
-            ex, ey = px - bx[i], py - by[i]
-            dist = math.sqrt(ex * ex + ey * ey)
-            ux, uy = ex / dist, ey / dist
-            res = dist - l2
-            h00 += ux * ux
-            h01 += ux * uy
-            h11 += uy * uy
-            g0 += ux * res
-            g1 += uy * res
-        dx, dy = solve_sym2(h00, h01, h11, g0, g1)
-        px -= dx
-        py -= dy
-    return np.array([px, py])
+#: the revision before the compiled kinematics: its Python ``Kinematics.fk`` / ``tool_velocity`` are the oracle
+BASELINE = "fc90e2c"
 
 
-def old_tool_velocity(kin: Kinematics, p: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
-    """``Kinematics.tool_velocity`` as it was in Python (the reference)."""
-    sxx = sxy = syy = rx = ry = 0.0
-    for i, (gx, gy) in enumerate(kin.drive_rows(float(p[0]), float(p[1]))):
-        td = float(theta_dot[i])
-        sxx += gx * gx
-        sxy += gx * gy
-        syy += gy * gy
-        rx += gx * td
-        ry += gy * td
-    return np.array(solve_sym2(sxx, sxy, syy, rx, ry))
+@pytest.fixture(scope="module")
+def old():
+    """:data:`BASELINE`'s ``Kinematics`` (its kinematics.py from git), the methods the kernels replaced."""
+    return baseline_module(BASELINE, "rtctrl/model/kinematics.py", "baseline_kinematics").Kinematics()
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +48,7 @@ def _elbows(kin: Kinematics, theta: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- FK
-def test_fk_is_the_old_fk_and_the_interpreted_kernel_bitwise(kin):
+def test_fk_is_the_old_fk_and_the_interpreted_kernel_bitwise(kin, old):
     """Exact angles (the IK's) and noisy ones, 0-5 Gauss-Newton steps: the compiled kernel, the
     kernel interpreted and the old method give the same floats."""
     rng = np.random.default_rng(11)
@@ -102,7 +59,7 @@ def test_fk_is_the_old_fk_and_the_interpreted_kernel_bitwise(kin):
     for trial, p in enumerate(_poses(2000, seed=12)):
         theta = kin.ik(p) + (rng.normal(0.0, 1e-3, 4) if trial % 2 else 0.0)
         iterations = trial % 6
-        want = old_fk(kin, theta, iterations)
+        want = old.fk(theta, iterations)
         assert kin.fk(theta, iterations).tolist() == want.tolist(), trial
         assert fk_kernel(theta, iterations, legs, k) == (0, want[0], want[1])
         assert compiled_fk(theta, iterations, legs, k) == (0, want[0], want[1])
@@ -145,13 +102,13 @@ def test_fk_of_noisy_angles_is_the_least_squares_optimum(kin, noise, iterations)
 @pytest.mark.parametrize("theta", [[-math.pi / 2, -math.pi / 2, math.pi / 2, math.pi / 2],   # elbows on y = 0
                                    [math.pi, 0.0, 0.0, math.pi],                              # on x = 0
                                    [float("nan"), 0.0, 0.0, 0.0]])
-def test_fk_with_the_elbows_on_one_line_raises_naming_the_angles(kin, theta):
-    with pytest.raises(SingularPoseError) as old:
-        old_fk(kin, np.array(theta))
+def test_fk_with_the_elbows_on_one_line_raises_naming_the_angles(kin, old, theta):
+    with pytest.raises(SingularPoseError) as before:
+        old.fk(np.array(theta))
     with pytest.raises(SingularPoseError, match=r"fk: drive angles theta = \[.*\] rad put the elbows on one line") \
             as new:
         kin.fk(np.array(theta))
-    assert str(new.value) == str(old.value)
+    assert str(new.value) == str(before.value)
     assert fk_kernel(np.array(theta), 3, kin._kernel_legs, kin._kernel_k)[0] == 1
 
 
@@ -208,7 +165,7 @@ def test_leg_kernel_statuses(kin):
     assert leg_kernel(float(far[0]), float(far[1]), 2, legs, k)[0] == 0       # leg 3 reaches it
 
 
-def test_tool_velocity_is_the_old_method_and_the_interpreted_kernel_bitwise(kin):
+def test_tool_velocity_is_the_old_method_and_the_interpreted_kernel_bitwise(kin, old):
     rng = np.random.default_rng(17)
     legs, k = kin._kernel_legs, kin._kernel_k
     kin.tool_velocity(np.zeros(2), np.zeros(4))                      # compiles (or loads) the kernel
@@ -216,7 +173,7 @@ def test_tool_velocity_is_the_old_method_and_the_interpreted_kernel_bitwise(kin)
     assert compiled_tv is not None and compiled_tv.py_func.__code__ is tool_velocity_kernel.__code__
     for p in _poses(2000, seed=18):
         td = rng.normal(0.0, 1.0, 4)
-        want = old_tool_velocity(kin, p, td)
+        want = old.tool_velocity(p, td)
         assert kin.tool_velocity(p, td).tolist() == want.tolist()
         assert tool_velocity_kernel(float(p[0]), float(p[1]), td, legs, k) == (0, want[0], want[1])
         assert compiled_tv(float(p[0]), float(p[1]), td, legs, k) == (0, want[0], want[1])
@@ -239,16 +196,16 @@ def test_tool_velocity_inverts_the_drive_jacobian(kin):
 
 
 @pytest.mark.parametrize("where", ["singular", "out of reach"])
-def test_tool_velocity_raises_the_detailed_error(kin, where):
+def test_tool_velocity_raises_the_detailed_error(kin, old, where):
     """A singular or unreachable pose: the same error as before (legs_scalar's detailed message)."""
     a1 = kin.anchors[0]
     p = _near_stretched_pose(kin, 2e-4) if where == "singular" else a1 - 0.56 * a1 / np.linalg.norm(a1)
     cls = SingularPoseError if where == "singular" else UnreachablePoseError
-    with pytest.raises(cls) as old:
-        old_tool_velocity(kin, p, np.ones(4))
+    with pytest.raises(cls) as before:
+        old.tool_velocity(p, np.ones(4))
     with pytest.raises(cls, match=r"leg 1 .* pose p = ") as new:
         kin.tool_velocity(p, np.ones(4))
-    assert str(new.value) == str(old.value)
+    assert str(new.value) == str(before.value)
 
 
 def test_a_pickled_model_runs_its_kernels_python_source(kin):

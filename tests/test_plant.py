@@ -190,7 +190,8 @@ def test_the_disturbance_restarts_at_the_first_enable_whatever_ran_before():
 
 
 def test_restarting_the_disturbance_at_step_0_changes_nothing():
-    """Offline runs enable at step 0: there the restart is a no-op (their results stay bitwise)."""
+    """Offline runs enable at step 0: there the restart (reseed, redraw the window) gives the same draw as
+    the reset did (their results stay bitwise); one 7 steps later starts the draw again from there."""
     def seen(restart: bool) -> np.ndarray:
         plant = Plant(Robot(), PlantConfig(encoder_noise=1e-4), TS,
                       DisturbanceGenerator(DisturbanceConfig(), TS, seed=7), seed=3)
@@ -200,3 +201,10 @@ def test_restarting_the_disturbance_at_step_0_changes_nothing():
         return _disturbance_seen(plant, 300)
 
     assert seen(True).tobytes() == seen(False).tobytes()
+    plant = Plant(Robot(), PlantConfig(encoder_noise=1e-4), TS, DisturbanceGenerator(DisturbanceConfig(), TS, seed=7),
+                  seed=3)
+    plant.reset(np.zeros(2))
+    for _ in range(7):
+        plant.step(np.zeros(4))
+    plant.restart_disturbance()
+    assert _disturbance_seen(plant, 300).tobytes() == seen(False).tobytes()

@@ -27,7 +27,7 @@ from rtctrl.control.estimator import correct_kernel, predict_kernel
 from rtctrl.control.riccati import riccati_kernel
 from rtctrl.model.discretisation import mul_pair, sdc_blocks, sdc_zoh_into
 from rtctrl.model.dynamics import terms_kernel
-from rtctrl.model.kinematics import fk_kernel, solve_sym2
+from rtctrl.model.kinematics import fk_kernel, normal_add, solve_sym2
 
 #: :func:`mpc_cycle`'s codes: the whole cycle done; FK failed (singular pose: nothing done); the
 #: model terms failed (y, x̂_{k|k} done); solved, but the plan is not finite or its first move
@@ -67,8 +67,8 @@ def keep_plan(U: np.ndarray, first: np.ndarray, u_max: float, A: np.ndarray, B: 
 
 
 #: what :func:`mpc_cycle` calls (:func:`rtctrl.jit.compiled`'s ``calls``)
-KERNELS = (fk_kernel, solve_sym2, correct_kernel, terms_kernel, sdc_zoh_into, sdc_blocks, mul_pair, riccati_kernel,
-           keep_plan, predict_kernel)
+KERNELS = (fk_kernel, solve_sym2, normal_add, correct_kernel, terms_kernel, sdc_zoh_into, sdc_blocks, mul_pair,
+           riccati_kernel, keep_plan, predict_kernel)
 
 
 def mpc_cycle(theta: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.ndarray, dyn: np.ndarray,

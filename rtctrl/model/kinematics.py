@@ -59,6 +59,14 @@ def solve_sym2(a00: float, a01: float, a11: float, b0: float, b1: float) -> tupl
     return (a11 * b0 - a01 * b1) / det, (a00 * b1 - a01 * b0) / det
 
 
+def normal_add(a00: float, a01: float, a11: float, b0: float, b1: float, gx: float, gy: float,
+               r: float) -> tuple[float, float, float, float, float]:
+    """The normal equations [[a00, a01], [a01, a11]] x = (b0, b1) of a 2-unknown least-squares problem
+    with the row (gx, gy) and right-hand side r added: (a00 + gx², a01 + gx gy, a11 + gy², b0 + gx r,
+    b1 + gy r). Scalar, RT-safe; for :func:`solve_sym2`."""
+    return a00 + gx * gx, a01 + gx * gy, a11 + gy * gy, b0 + gx * r, b1 + gy * r
+
+
 class Kinematics:
     """Geometry of the robot: IK, FK, drive and leg Jacobians, workspace checks.
 
@@ -239,7 +247,7 @@ class Kinematics:
         :meth:`fk`)."""
         if self._fk is None:
             self._fk = self._kernel(fk_kernel, self._kernel_legs[:, 3].copy(), 3, self._kernel_legs, self._kernel_k,
-                                    calls=(solve_sym2,))
+                                    calls=(solve_sym2, normal_add))
         t = as_vector4(theta, "fk: drive angles theta")
         status, px, py = self._fk(t, iterations, self._kernel_legs, self._kernel_k)
         if status:
@@ -296,7 +304,7 @@ class Kinematics:
         theta_dot. RT-safe (as :meth:`tool_velocity`)."""
         if self._tool_velocity is None:
             self._tool_velocity = self._kernel(tool_velocity_kernel, 0.0, 0.0, np.zeros(4), self._kernel_legs,
-                                               self._kernel_k, calls=(leg_kernel, solve_sym2))
+                                               self._kernel_k, calls=(leg_kernel, solve_sym2, normal_add))
         px, py = float(p[0]), float(p[1])
         status, vx, vy = self._tool_velocity(px, py, as_vector4(theta_dot, "tool_velocity: drive rates theta_dot"),
                                              self._kernel_legs, self._kernel_k)
@@ -400,13 +408,7 @@ def tool_velocity_kernel(px: float, py: float, theta_dot: np.ndarray, legs: np.n
         if status:
             return status, 0.0, 0.0
         q = 1.0 / (l1 * sb)
-        gx, gy = cp * q, sp * q
-        td = theta_dot[i]
-        sxx += gx * gx
-        sxy += gx * gy
-        syy += gy * gy
-        rx += gx * td
-        ry += gy * td
+        sxx, sxy, syy, rx, ry = normal_add(sxx, sxy, syy, rx, ry, cp * q, sp * q, theta_dot[i])
     vx, vy = solve_sym2(sxx, sxy, syy, rx, ry)
     return 0, vx, vy
 
@@ -426,12 +428,7 @@ def fk_kernel(theta: np.ndarray, iterations: int, legs: np.ndarray, k: np.ndarra
     q1 = bx[0] * bx[0] + by[0] * by[0]
     for i in range(1, 4):
         ax, ay = 2.0 * (bx[i] - bx[0]), 2.0 * (by[i] - by[0])
-        rhs = bx[i] * bx[i] + by[i] * by[i] - q1
-        n00 += ax * ax
-        n01 += ax * ay
-        n11 += ay * ay
-        r0 += ax * rhs
-        r1 += ay * rhs
+        n00, n01, n11, r0, r1 = normal_add(n00, n01, n11, r0, r1, ax, ay, bx[i] * bx[i] + by[i] * by[i] - q1)
     if not n00 * n11 - n01 * n01 > 1e-12 * (n00 + n11) ** 2:
         return 1, 0.0, 0.0
     px, py = solve_sym2(n00, n01, n11, r0, r1)
@@ -440,13 +437,7 @@ def fk_kernel(theta: np.ndarray, iterations: int, legs: np.ndarray, k: np.ndarra
         for i in range(4):
             ex, ey = px - bx[i], py - by[i]
             dist = math.sqrt(ex * ex + ey * ey)
-            ux, uy = ex / dist, ey / dist
-            res = dist - l2
-            h00 += ux * ux
-            h01 += ux * uy
-            h11 += uy * uy
-            g0 += ux * res
-            g1 += uy * res
+            h00, h01, h11, g0, g1 = normal_add(h00, h01, h11, g0, g1, ex / dist, ey / dist, dist - l2)
         dx, dy = solve_sym2(h00, h01, h11, g0, g1)
         px -= dx
         py -= dy
