@@ -180,7 +180,7 @@ def test_riccati_kernel_cache_dir_and_start_up(monkeypatch, tmp_path):
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "nb"))
     assert jit.cache_dir() == tmp_path / "nb"
     MpcProblem(C_POS, 4, 3, QY, (0.1,) * 4)
-    st = jit.STARTUP["riccati_kernel"]
+    st = jit.STARTUP["riccati_robot"]
     assert st["import_s"] >= 0.0 and st["load_s"] > 0.0 and st["cache_dir"]
 
 
@@ -279,3 +279,40 @@ def test_bad_arguments_are_rejected():
         MpcProblem(C_POS, 4, N, QY, QU, QD)
     with pytest.raises(ControlError, match="horizon"):
         Prediction(C_POS, 4, 0)
+
+
+def test_the_robot_sized_riccati_kernel_is_the_general_one_bitwise():
+    """riccati_robot (the robot's sizes as constants, compiled) gives bitwise the general kernel's U, H_uu
+    and J* on random problems of the modified MPC; it refuses other sizes by name, and a problem of other
+    sizes runs the general kernel, which then agrees with the QR route."""
+    from rtctrl.control import riccati
+
+    robot, general = riccati.kernel(), riccati.kernel((4, 4, 3))
+    assert robot.py_func.__code__ is riccati.riccati_robot.__code__
+    assert general.py_func.__code__ is riccati.riccati_kernel.__code__
+    rng = np.random.default_rng(17)
+    for trial in range(40):
+        n, m, p, N = 4, 4, 2, int(rng.integers(1, 25))
+        A, B = np.eye(n) + 0.05 * rng.standard_normal((n, n)), 0.1 * rng.standard_normal((n, m))
+        args = (A, B, rng.standard_normal(n), rng.standard_normal((N + 1, p)), rng.standard_normal((p, n)),
+                rng.random(p) + 0.1, rng.random(m), rng.random(m) + 1e-3, rng.standard_normal((m, n)),
+                rng.standard_normal((m, p)))
+        got = []
+        for fn in (robot, general):
+            U, H = np.zeros(N * m), np.zeros((m, m))
+            J = fn(*args, np.zeros(riccati.work_size(n, m, p, N)), U, H)
+            got.append((J, U.tolist(), H.tolist()))
+        assert got[0] == got[1], trial
+    with pytest.raises(ValueError, match="riccati_robot"):
+        robot(np.eye(3), np.eye(3, 4), *args[2:], np.zeros(riccati.work_size(3, 4, 2, N)), np.zeros(N * 4),
+              np.zeros((4, 4)))
+    C = rng.standard_normal((3, 4))                                   # three outputs: the general kernel
+    fast, qr = (MpcProblem(C, 4, 6, (1.0, 1.5, 0.5), (0.1,) * 4, solver=s) for s in ("riccati", "qr"))
+    assert fast.riccati._fn.py_func.__code__ is riccati.riccati_kernel.__code__
+    A, B = np.eye(4) + 0.05 * rng.standard_normal((4, 4)), 0.1 * rng.standard_normal((4, 4))
+    x, R = rng.standard_normal(4), rng.standard_normal((7, 3))
+    for pb in (fast, qr):
+        pb.build(A, B)
+    (U1, s1), (U2, s2) = fast.solve(x, R), qr.solve(x, R)
+    np.testing.assert_allclose(U1, U2, rtol=0, atol=1e-9 * np.abs(U2).max())
+    assert abs(s1 - s2) <= 1e-9 * s2

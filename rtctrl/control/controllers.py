@@ -34,6 +34,7 @@ from rtctrl.control.cycle import FK_FAILED, MODEL_FAILED, SOLVED, compiled_cycle
 from rtctrl.control.estimator import Estimator
 from rtctrl.control.ha_laws import AttenuationController, ReferenceLaw
 from rtctrl.control.mpc import MpcProblem
+from rtctrl.control.riccati import ROBOT_SIZES
 from rtctrl.control.torque_limits import TorqueLimiter, saturate
 from rtctrl.errors import ControlError
 from rtctrl.model.kinematics import as_vector4
@@ -289,7 +290,7 @@ class MpcController(EstimatingController):
         self._cycle = None
         ric = problem.riccati
         if (ric is not None and limiter.limits == "first_move" and limiter.u_max == self.u_max
-                and getattr(robot, "compiled", False)):
+                and (ric.n, ric.m, ric.p) == ROBOT_SIZES and getattr(robot, "compiled", False)):
             self._head = (3, *robot.kernel_arrays(), *estimator.kernel_arrays()[:8], self.Ts, self.A, self.B)
             wy, qy, qd, qu, kx, kr, wk, huu = ric.kernel_arrays()
             self._tail = (wy, qy, qd, qu, kx, kr, wk, problem.U, huu, self.u_max, fallback is not None,

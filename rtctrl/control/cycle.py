@@ -24,7 +24,7 @@ from typing import Any, Callable
 import numpy as np
 
 from rtctrl.control.estimator import correct_kernel, predict_kernel
-from rtctrl.control.riccati import riccati_kernel
+from rtctrl.control.riccati import riccati_robot, riccati_steps
 from rtctrl.model.discretisation import mul_pair, sdc_blocks, sdc_zoh_into
 from rtctrl.model.dynamics import terms_kernel
 from rtctrl.model.kinematics import fk_kernel, normal_add, solve_sym2
@@ -68,7 +68,7 @@ def keep_plan(U: np.ndarray, first: np.ndarray, u_max: float, A: np.ndarray, B: 
 
 #: what :func:`mpc_cycle` calls (:func:`rtctrl.jit.compiled`'s ``calls``)
 KERNELS = (fk_kernel, solve_sym2, normal_add, correct_kernel, terms_kernel, sdc_zoh_into, sdc_blocks, mul_pair,
-           riccati_kernel, keep_plan, predict_kernel)
+           riccati_robot, riccati_steps, keep_plan, predict_kernel)
 
 
 def mpc_cycle(theta: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.ndarray, dyn: np.ndarray,
@@ -83,7 +83,8 @@ def mpc_cycle(theta: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.n
     theta (4,) drive angles; ``legs, kin, dyn`` the model's kernel constants
     (:meth:`~rtctrl.model.robot.Robot.kernel_arrays`); C (p, n), G (n, p), H (n, p), x_pred,
     nu, x_filt, x_nom and the form (``deviation``) the estimator's; A, B (n, n), (n, m) out;
-    R (N+1, p) = r_k..r_{k+N}; Wy .. Huu0 the Riccati problem's (:func:`~rtctrl.control.riccati.riccati_kernel`);
+    R (N+1, p) = r_k..r_{k+N}; Wy .. Huu0 the Riccati problem's (:func:`~rtctrl.control.riccati.riccati_robot`:
+    the robot's sizes);
     ``keep``: keep the applied plan into U_keep .. x_keep (the anytime fallback's); y (p,),
     u, u_r (m,) out; t, w (n,) the estimator's work arrays. Compiled by :func:`compiled_cycle`.
     """
@@ -98,7 +99,7 @@ def mpc_cycle(theta: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.n
     if terms[0] != 0.0:
         return MODEL_FAILED, 0.0
     sdc_zoh_into(terms, Ts, A, B)
-    J = riccati_kernel(A, B, x_filt, R, Wy, qy, qd, qu, Kx, Kr, wk, U, Huu0)
+    J = riccati_robot(A, B, x_filt, R, Wy, qy, qd, qu, Kx, Kr, wk, U, Huu0)
     if not (J >= 0.0 and J < math.inf):                      # H_uu not positive definite, or not finite
         return SOLVED, J
     m = u.shape[0]

@@ -42,19 +42,42 @@ from rtctrl.errors import ControlError
 from rtctrl.jit import compiled
 
 
+#: the sizes of this robot's MPC problem: states [p; v], drives, tool outputs (:func:`riccati_robot`)
+ROBOT_SIZES = (4, 4, 2)
+
+
 def riccati_kernel(A: np.ndarray, B: np.ndarray, x: np.ndarray, R: np.ndarray, Wy: np.ndarray,
-             qy: np.ndarray, qd: np.ndarray, qu: np.ndarray, Kx: np.ndarray, Kr: np.ndarray,
-             wk: np.ndarray, U: np.ndarray, Huu0: np.ndarray) -> float:
-    """The kernel (module docstring): U (N·m,) and H_uu of step 0 (m, m) into the outputs;
-    returns J* (< 0: H_uu not positive definite). ``Wy`` = diag(q_yr) C (p, n); ``wk`` scratch of
-    :func:`work_size` floats. Compiled by :func:`kernel`.
+                   qy: np.ndarray, qd: np.ndarray, qu: np.ndarray, Kx: np.ndarray, Kr: np.ndarray,
+                   wk: np.ndarray, U: np.ndarray, Huu0: np.ndarray) -> float:
+    """The kernel (module docstring) for any sizes n, m, p (read from A, B, Wy): :func:`riccati_steps`.
+    Compiled by :func:`kernel`."""
+    return riccati_steps(A.shape[0], B.shape[1], Wy.shape[0], A, B, x, R, Wy, qy, qd, qu, Kx, Kr, wk, U, Huu0)
+
+
+def riccati_robot(A: np.ndarray, B: np.ndarray, x: np.ndarray, R: np.ndarray, Wy: np.ndarray,
+                  qy: np.ndarray, qd: np.ndarray, qu: np.ndarray, Kx: np.ndarray, Kr: np.ndarray,
+                  wk: np.ndarray, U: np.ndarray, Huu0: np.ndarray) -> float:
+    """:func:`riccati_kernel` for the robot's sizes (:data:`ROBOT_SIZES`) as constants: compiled, the
+    small loops have constant trip counts, which LLVM unrolls (0.7x the time of the general
+    kernel at N = 20 on this host; the same operations in the same order, so bitwise its
+    results: tested). ValueError for other sizes (compiled without bounds checks: it must not
+    index past an array)."""
+    n, m, p = ROBOT_SIZES
+    if A.shape[0] != n or A.shape[1] != n or B.shape[0] != n or B.shape[1] != m or Wy.shape[0] != p:
+        raise ValueError("riccati_robot: A (4, 4), B (4, 4) and Wy (2, 4) only (riccati_kernel takes any sizes)")
+    return riccati_steps(n, m, p, A, B, x, R, Wy, qy, qd, qu, Kx, Kr, wk, U, Huu0)
+
+
+def riccati_steps(n: int, m: int, p: int, A: np.ndarray, B: np.ndarray, x: np.ndarray, R: np.ndarray,
+                  Wy: np.ndarray, qy: np.ndarray, qd: np.ndarray, qu: np.ndarray, Kx: np.ndarray,
+                  Kr: np.ndarray, wk: np.ndarray, U: np.ndarray, Huu0: np.ndarray) -> float:
+    """The recursion of n states, m moves and p outputs: U (N·m,) and H_uu of step 0 (m, m) into
+    the outputs; returns J* (< 0: H_uu not positive definite). ``Wy`` = diag(q_yr) C (p, n); ``wk``
+    scratch of :func:`work_size` floats.
 
     Stacked form (few loop nests: fast to compile): Φ = [A B] (n, n+m), Ψ = [E F] (ρ, n+m); per
     step H = ΨᵀΨ + ΦᵀP Φ = [[H_xx, H_uxᵀ], [H_ux, H_uu]] and h = Ψᵀe_j + Φᵀq = [h_x; h_u].
     """
-    n = A.shape[0]
-    m = B.shape[1]
-    p = Wy.shape[0]
     N = R.shape[0] - 1
     nm = n + m
     rho = p + 2 * m
@@ -207,15 +230,18 @@ def work_size(n: int, m: int, p: int, N: int) -> int:
     return 2 * n * nm + rho * nm + N * rho + 2 * nm * nm + N * m * nm + n * n + n + 2 * nm + m
 
 
-def kernel() -> Callable[..., float]:
-    """The compiled :func:`riccati_kernel` (:func:`rtctrl.jit.compiled`: numba ``njit(cache=True)``, its
+def kernel(sizes: tuple[int, int, int] = ROBOT_SIZES) -> Callable[..., float]:
+    """The compiled kernel for problems of ``sizes`` (n, m, p): :func:`riccati_robot` for the robot's,
+    else :func:`riccati_kernel` (:func:`rtctrl.jit.compiled`: numba ``njit(cache=True)``, its
     on-disk cache in :func:`rtctrl.jit.cache_dir`), made once per process; the first call compiles
-    (cold cache) or loads the machine code (warm cache), its cost in ``rtctrl.jit.STARTUP["riccati_kernel"]``.
-    Not RT."""
-    n, m, p, N = 4, 4, 2, 2                                   # one call: compile or load, then run
-    return compiled(riccati_kernel, np.eye(n), np.eye(n, m), np.zeros(n), np.zeros((N + 1, p)), np.eye(p, n),
+    (cold cache) or loads the machine code (warm cache), its cost in ``rtctrl.jit.STARTUP`` under the
+    kernel's name. Not RT."""
+    n, m, p = sizes
+    N = 2                                                     # one call: compile or load, then run
+    fn = riccati_robot if tuple(sizes) == ROBOT_SIZES else riccati_kernel
+    return compiled(fn, np.eye(n), np.eye(n, m), np.zeros(n), np.zeros((N + 1, p)), np.eye(p, n),
                     np.ones(p), np.ones(m), np.ones(m), np.zeros((m, n)), np.zeros((m, p)),
-                    np.zeros(work_size(n, m, p, N)), np.zeros(N * m), np.zeros((m, m)))
+                    np.zeros(work_size(n, m, p, N)), np.zeros(N * m), np.zeros((m, m)), calls=(riccati_steps,))
 
 
 class RiccatiProblem:
@@ -244,7 +270,7 @@ class RiccatiProblem:
         self._wk = np.zeros(work_size(n, m, p, N))
         #: H_uu of step 0 of the last solve: the first move's Hessian W⁻¹ (m, m)
         self.first_hessian = np.zeros((m, m))
-        self._fn = kernel()
+        self._fn = kernel((n, m, p))
         # one call with this problem's own buffers: any specialisation is made now, not in a cycle
         self._fn(np.eye(n), np.zeros((n, m)), np.zeros(n), np.zeros((N + 1, p)), self._Wy, self._qy, self._qd,
                  self._qu, self._Kx, self._Kr, self._wk, np.zeros(N * m), self.first_hessian)
