@@ -148,6 +148,27 @@ def _largest_difference(a: dict, b: dict) -> float:
     return worst
 
 
+def _loop_alone() -> tuple[float, float]:
+    """(wall, CPU) x real time of the offline loop of the default run (7 s, the simulated clock, the
+    offline gc policy as :func:`rtctrl.assembly.simulate` sets it) with nothing to do in it."""
+    import dataclasses
+
+    import probe  # noqa: E402  (benchmarks/probe.py: the zero-cost stand-ins of the loop benchmarks)
+
+    from rtctrl.assembly import Assembly
+    from rtctrl.loop.clock import SimulatedClock
+    from rtctrl.loop.sinks import ArraySink
+
+    cfg = config.load(None, [])
+    cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, realtime=type(cfg.loop.realtime)(), gc="default"))
+    parts = Assembly(cfg)
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    res = parts.run(clock=SimulatedClock(), drives=probe.NullDrives(), controller=probe.NullController(parts.n_cycles),
+                    sinks=[ArraySink(parts.n_cycles)])
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    return res.cycles * cfg.loop.period / wall, res.cycles * cfg.loop.period / cpu
+
+
 def simulation(rounds: int, rev: str | None) -> None:
     """The simulation factor of both kinds (work tree, in this process) beside the targets, and with
     ``rev`` the same runs on REV's tree and the work tree in fresh interpreters, alternating."""
@@ -168,6 +189,11 @@ def simulation(rounds: int, rev: str | None) -> None:
                 speed.append((cycles * cfg.loop.period / wall, cycles * cfg.loop.period / cpu))
             sp = np.array(speed)
             print(f"  {label:40s} {np.median(sp[:, 0]):7.1f}x {np.median(sp[:, 1]):7.1f}x {target:6.0f}x")
+        sp = np.array([_loop_alone() for _ in range(rounds)])
+        print(f"  {'the loop alone (the ceiling, see below)':40s} {np.median(sp[:, 0]):7.1f}x "
+              f"{np.median(sp[:, 1]):7.1f}x")
+    print("  the loop alone: the same loop and records with a zero-cost controller on zero-cost drives "
+          "(benchmarks/probe.py's stand-ins): no controller and plant can make a simulation faster")
     if rev is None:
         return
     commit = baseline.resolve(baseline.REPO, rev)

@@ -113,7 +113,7 @@ loop:
   divergence_limit: 0.005       # m, |estimated - measured tool position| beyond this ...
   divergence_cycles: 25         # cycles, ... for this many consecutive cycles (a non-finite estimate at once) = estimator diverged
   on_divergence: stop           # stop = safety stop; warn = one event, the diverged cycles counted, continue
-  gc: disable                   # disable = collect, freeze, disable during the run; freeze = collect + freeze; default = untouched
+  gc: disable                   # daemon runs (offline runs leave it alone): disable = collect, freeze, disable; freeze = collect + freeze; default = untouched
   duration: null                # s, run length; null = until the trajectory ends
   hist_bin: 1.0e-05             # s, lateness histogram bin width
   hist_max: 0.005               # s, lateness histogram upper end (beyond: overflow count)

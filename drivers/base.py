@@ -164,7 +164,7 @@ class DriveSet(ABC):
         if self._state not in (DriveState.INACTIVE, DriveState.ACTIVE, DriveState.FAULT):
             raise DriveStateError(f"read() refused in state {self._state.name}")
         fb = self._read()
-        if self._state != DriveState.FAULT and fb.fault.any():
+        if self._state != DriveState.FAULT and True in fb.fault.tolist():   # a few bools: cheaper than .any()
             self._enter_fault()
         return fb
 
@@ -177,13 +177,19 @@ class DriveSet(ABC):
         """
         if self._state != DriveState.ACTIVE:
             raise DriveStateError(f"write() refused in state {self._state.name}: commands need ACTIVE")
-        u, lim = self._u, self.torque_limit
-        # np.clip's values (NaN passes through) by its two ufuncs: the np.clip wrapper costs twice as much
-        np.minimum(np.maximum(torque, -lim, out=u), lim, out=u)
-        if not math.isfinite(u.dot(u)):       # bounded by n lim^2 once clipped: a NaN (or an absurd limit)
-            u[:] = 0.0
+        lim = self.torque_limit
+        low = -lim
+        # np.clip's values (NaN passes through, +-inf to the limit) on the n floats: two ufuncs with a
+        # scalar bound and an out= cost several times the comparisons
+        clipped = [lim if v > lim else low if v < low else v for v in np.asarray(torque, dtype=float).tolist()]
+        if len(clipped) != self.n:
+            raise DriveError(f"write() needs {self.n} torques, got {len(clipped)}")
+        if not math.isfinite(sum(clipped)):   # bounded by n lim once clipped: a NaN (or an absurd limit)
+            self._u[:] = 0.0                  # nothing held: a skipped period after this gets zero torque
             raise DriveError(f"write() refused non-finite torque {np.asarray(torque, float).tolist()} N m")
-        self._write(self._u)
+        u = self._u
+        u[:] = clipped
+        self._write(u)
 
     def elapse(self, periods: int) -> None:
         """``periods`` control periods passed without a cycle (the loop skipped deadlines). RT-safe.

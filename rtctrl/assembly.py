@@ -280,14 +280,17 @@ def simulate(cfg: Config, controller: Controller | None = None,
     prepares its disturbance for it); ``plant_hook(plant) -> plant`` may wrap or inspect
     the plant the drives are built on (:func:`rtctrl.compare.runner.run_controller`
     observes the true positions through it). The real-time measures of
-    ``loop.realtime`` are not applied offline.
+    ``loop.realtime`` and the collector policy ``loop.gc`` are not applied offline: a simulated
+    clock has no deadline a collection could miss, and the policy's full collection costs ~0.1 s
+    per run in a process that holds the designs (a tenth of a 7 s simulation).
     """
     import dataclasses
 
     sim_cfg = dataclasses.replace(
         cfg,
         drives=dataclasses.replace(cfg.drives, backend="sim", emulate="none"),
-        loop=dataclasses.replace(cfg.loop, realtime=type(cfg.loop.realtime)(), duration=run_length(cfg, duration)),
+        loop=dataclasses.replace(cfg.loop, realtime=type(cfg.loop.realtime)(), gc="default",
+                                 duration=run_length(cfg, duration)),
     )
     parts = Assembly(sim_cfg)
     if controller is None:

@@ -60,6 +60,7 @@ class Plant:
         counts = self.cfg.encoder_counts
         self._quantum = 2.0 * math.pi / counts if counts > 0 else 0.0
         self._theta, self._G = np.empty(4), np.empty((4, 2))   # sensor geometry of step _legs_k
+        self._gw = np.empty(4)                                 # G sigma_y w_y of a read
         self._integrate = self.true.integrator()               # compiled now (or loaded from the cache)
         self._legs_k = -1
         self.reset(np.zeros(2))
@@ -72,6 +73,7 @@ class Plant:
         vx, vy = (0.0, 0.0) if v0 is None else (float(v0[0]), float(v0[1]))
         self._x = [float(p0[0]), float(p0[1]), vx, vy]       # the state as floats (the sensors' input)
         self._xa = np.array(self._x)                         # and as the integrator's array
+        self._v = self._xa[2:]                               # its velocity (a view)
         self.k = 0
         self.applied_torque = np.zeros(4)
         self._rng = np.random.default_rng(self.seed)
@@ -186,14 +188,31 @@ class Plant:
 
     def encoder_angles(self) -> np.ndarray:
         """Measured drive angles theta (4,) rad at the current step (noise + quantisation)."""
-        theta, G = self._geometry()
-        theta = theta.copy() if self._w_y is None else theta + G @ self._w_y
-        if self._enc_noise is not None:
-            theta += self._enc_noise
-        if self._quantum > 0.0:
-            theta = np.rint(theta / self._quantum) * self._quantum    # np.round's own kernel, fewer calls
-        return theta
+        out = np.empty(4)
+        self.encoder_angles_into(out)
+        return out
 
     def drive_velocities(self) -> np.ndarray:
         """True drive velocities theta_dot = G(p) v (4,) rad/s."""
-        return self._geometry()[1] @ np.array(self._x[2:])
+        out = np.empty(4)
+        self.drive_velocities_into(out)
+        return out
+
+    def encoder_angles_into(self, out: np.ndarray) -> None:
+        """:meth:`encoder_angles` into ``out`` (4,) (the sim drives' feedback array): the same numpy
+        operations on the same operands, in place, so no array is made."""
+        theta, G = self._geometry()
+        if self._w_y is None:
+            out[:] = theta
+        else:
+            np.add(theta, np.matmul(G, self._w_y, out=self._gw), out=out)
+        if self._enc_noise is not None:
+            out += self._enc_noise
+        q = self._quantum
+        if q > 0.0:
+            np.rint(np.divide(out, q, out=out), out=out)      # np.round's own kernel, fewer calls
+            out *= q
+
+    def drive_velocities_into(self, out: np.ndarray) -> None:
+        """:meth:`drive_velocities` into ``out`` (4,), no array made."""
+        np.matmul(self._geometry()[1], self._v, out=out)

@@ -78,8 +78,8 @@ class SimDriveSet(DriveSet):
         if not self._stepped:
             plant.step(self._zero)
         self._stepped = False
-        fb.angle[:] = plant.encoder_angles()
-        fb.velocity[:] = plant.drive_velocities()
+        plant.encoder_angles_into(fb.angle)
+        plant.drive_velocities_into(fb.velocity)
         fb.torque[:] = plant.applied_torque
         fb.t = self._clock()
         return fb

@@ -83,6 +83,12 @@ class ReferencePlant(Plant):
         self.k += 1
         self._draw_noise()
 
+    def encoder_angles_into(self, out: np.ndarray) -> None:     # what the sim drives read
+        out[:] = self.encoder_angles()
+
+    def drive_velocities_into(self, out: np.ndarray) -> None:
+        out[:] = self.drive_velocities()
+
     def encoder_angles(self) -> np.ndarray:
         p = np.array(self._x[:2])
         theta = self.true.ik(p)

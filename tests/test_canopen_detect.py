@@ -208,11 +208,11 @@ class _Closable:
 class _Plant:
     applied_torque = np.zeros(4)
 
-    def encoder_angles(self):
-        return np.zeros(4)
+    def encoder_angles_into(self, out):
+        out[:] = 0.0
 
-    def drive_velocities(self):
-        return np.zeros(4)
+    def drive_velocities_into(self, out):
+        out[:] = 0.0
 
     def step(self, u):
         pass

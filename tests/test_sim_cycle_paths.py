@@ -143,3 +143,125 @@ def test_write_clips_as_np_clip_and_refuses_nan():
     assert drives.plant.k == k
     drives.shutdown()
 
+
+
+def test_write_refuses_a_wrong_count_and_holds_nothing_after_a_nan():
+    """A command of the wrong length is refused by name; after a refused NaN command the held command
+    (what a skipped period applies) is zero, not the refused one nor the one before."""
+    cfg = dataclasses.replace(config.default(), disturbance=dataclasses.replace(config.default().disturbance,
+                                                                                 enabled=False))
+    drives = assembly.open_drives(cfg)
+    drives.configure()
+    drives.activate()
+    with pytest.raises(DriveError, match="needs 4 torques, got 3"):
+        drives.write(np.zeros(3))
+    drives.write(np.full(4, 0.1))
+    with pytest.raises(DriveError, match="non-finite torque"):
+        drives.write(np.array([0.2, np.nan, 0.2, 0.2]))
+    drives.elapse(1)
+    assert drives.plant.applied_torque.tolist() == [0.0] * 4
+    drives.shutdown()
+
+
+def test_saturate_kernel_is_saturate_bitwise():
+    """The compiled cycle's limit (interpreted here; compiled inside ct_cycle, run by the closed-loop test
+    below) scales as saturate does, including where a NaN stands first or later."""
+    from rtctrl.control.torque_limits import saturate, saturate_kernel
+
+    rng = np.random.default_rng(5)
+    cases = [rng.uniform(-3, 3, 4) for _ in range(200)] + [np.array([0.5, -0.5, 0.2, 0.0]), np.zeros(4)]
+    for pos in range(4):
+        u = rng.uniform(-3, 3, 4)
+        u[pos] = np.nan
+        cases.append(u)
+    for u in cases:
+        a, b = u.copy(), u.copy()
+        saturate(a, 1.0)
+        saturate_kernel(b, 1.0)
+        assert np.array_equal(a, b, equal_nan=True), u
+
+
+def _ct_closed_loop(cfg, ctl, steps):
+    """Records of ``steps`` cycles of ``ctl`` on the disturbed, noisy plant (angles and rates read)."""
+    from drivers.base import Feedback
+    from rtctrl.model.disturbance import DisturbanceGenerator
+    from rtctrl.record import new_records
+    from sim_hw.plant import Plant
+
+    Ts = cfg.loop.period
+    plant = Plant(ctl.robot, cfg.plant, Ts, DisturbanceGenerator(cfg.disturbance, Ts, 3), 3)
+    plant.reset(ctl.reference.p0)
+    fb = Feedback(4)
+    plant.encoder_angles_into(fb.angle)
+    ctl.reset(fb.angle, 0.0)
+    recs = new_records(steps)
+    for k in range(steps):
+        plant.encoder_angles_into(fb.angle)
+        plant.drive_velocities_into(fb.velocity)
+        plant.step(ctl.update(k, fb, recs[k]))
+    return recs, plant.state
+
+
+def test_the_compiled_computed_torque_cycle_gives_the_pieces_floats_bitwise():
+    """ct_cycle calls the pieces' kernels in their order: a closed-loop run of the disturbed S with encoder
+    noise and u_max 0.03 N m (so the limit scales some cycles) gives bitwise the records and the final
+    state of the same controller with the compiled cycle switched off (the pieces only)."""
+    cfg = config.load(None, ["controller.kind=computed_torque", "robot.u_max=0.03", "plant.encoder_noise=1e-5"])
+    fused, pieces = assembly.build_controller(cfg), assembly.build_controller(cfg)
+    assert fused._cycle is not None
+    pieces._cycle = None
+    (a, xa), (b, xb) = _ct_closed_loop(cfg, fused, 1500), _ct_closed_loop(cfg, pieces, 1500)
+    limited = np.abs(a["u"]).max(axis=1) >= 0.03 * (1 - 1e-12)
+    assert 0 < limited.sum() < len(a)                 # the limit acted in some cycles, not all: a real comparison
+    for name in ("y", "xhat", "r", "u_r", "u_a", "u", "solver_status", "sqrt_j"):
+        assert a[name].tolist() == b[name].tolist(), name
+    assert xa.tolist() == xb.tolist()
+
+
+def test_the_compiled_computed_torque_cycle_raises_the_detailed_error_of_a_singular_pose():
+    """Elbows on one line (all four at (+-a, 0)): the compiled cycle stops and the pieces raise FK's error."""
+    from drivers.base import Feedback
+    from rtctrl.errors import SingularPoseError
+
+    cfg = config.load(None, ["controller.kind=computed_torque"])
+    ctl = assembly.build_controller(cfg)
+    assert ctl._cycle is not None
+    ctl.reset(ctl.robot.ik(ctl.reference.p0), 0.0)
+    legs = ctl.robot.kernel_arrays()[0]
+    fb = Feedback(4)
+    fb.angle[:] = np.where(legs[:, 1] > 0, -np.pi / 2, np.pi / 2)    # B_i = A_i + l1 e(theta_i) on the x axis
+    u = ctl._u.copy()
+    with pytest.raises(SingularPoseError, match="elbows on one line"):
+        ctl.update(0, fb, None)
+    assert ctl._u.tolist() == u.tolist()
+
+
+def test_an_offline_run_leaves_the_garbage_collector_alone():
+    """loop.gc (here disable: collect, freeze, disable) is a daemon measure: an offline run keeps the
+    automatic collection on and freezes nothing (the daemon's side: tests/test_loop_runner.py)."""
+    import gc
+
+    cfg = config.load(None, ["controller.kind=computed_torque", "loop.gc=disable"])
+    ctl = assembly.build_controller(cfg)
+    update, seen = ctl.update, []
+
+    def observed(k, fb, rec):
+        seen.append((gc.isenabled(), gc.get_freeze_count()))
+        return update(k, fb, rec)
+
+    ctl.update = observed
+    assert gc.isenabled()
+    frozen = gc.get_freeze_count()
+    assembly.simulate(cfg, ctl, duration=0.1)
+    assert len(seen) >= 50 and set(seen) == {(True, frozen)}
+
+
+def test_the_offline_statistics_accounted_at_once_are_the_records_statistics():
+    """On the simulated clock the loop accounts all noted cycles at each flush (no deadline to keep):
+    its statistics are those of its records (the same summary, exact percentiles included)."""
+    from rtctrl.loop.stats import deadline_stats
+
+    cfg = config.load(None, ["controller.kind=computed_torque"])
+    res = assembly.simulate(cfg, duration=1.5)
+    assert res.cycles == len(res.records) == 750              # several flushes (from 256 noted cycles)
+    assert res.stats == deadline_stats(res.records, bin_width=cfg.loop.hist_bin, hist_max=cfg.loop.hist_max)

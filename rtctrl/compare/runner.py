@@ -130,9 +130,9 @@ def with_kind(cfg: Config, kind: str) -> Config:
 class _TruthSink:
     """Record sink keeping the plant's true tool position and time at each cycle's measurement.
 
-    The plant's ``encoder_angles`` is wrapped (on this plant instance only) to
-    remember the true position and plant time whenever the drives sample the
-    encoders; the record pushed after that read gets them. So record k pairs y_k
+    The plant's ``encoder_angles_into`` (what the drives and ``encoder_angles`` read through) is
+    wrapped (on this plant instance only) to remember the true position and plant time whenever
+    the drives sample the encoders; the record pushed after that read gets them. So record k pairs y_k
     with the true position at the same instant, whatever the plant's step count,
     and the metric phases follow the plant's (the disturbance's) time. Offline only.
     """
@@ -147,16 +147,16 @@ class _TruthSink:
         self._last_t = math.nan
 
     def attach(self, plant: Plant) -> Plant:
-        """Wrap ``plant.encoder_angles`` to note the true position at each read; returns the plant."""
-        sample = plant.encoder_angles
+        """Wrap ``plant.encoder_angles_into`` to note the true position at each read; returns the plant."""
+        sample = plant.encoder_angles_into
 
-        def encoder_angles() -> np.ndarray:
+        def encoder_angles_into(out: np.ndarray) -> None:
             self._last = plant.position                 # floats: no array per read
             self._last_t = plant.t
-            return sample()
+            sample(out)
 
         # an instance-level wrapper of the bound method: the drives built on this plant call it
-        plant.encoder_angles = encoder_angles  # type: ignore[method-assign]
+        plant.encoder_angles_into = encoder_angles_into  # type: ignore[method-assign]
         return plant
 
     def push(self, rec: np.void) -> None:

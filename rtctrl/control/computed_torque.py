@@ -16,10 +16,11 @@ from typing import Any
 import numpy as np
 
 from rtctrl.control.base import Controller
-from rtctrl.control.torque_limits import saturate
+from rtctrl.control.torque_limits import saturate, saturate_kernel
 from rtctrl.record import SolverStatus
 from rtctrl.model import Robot
-from rtctrl.model.kinematics import solve_sym2
+from rtctrl.model.dynamics import terms_kernel
+from rtctrl.model.kinematics import as_vector4, fk_kernel, leg_kernel, normal_add, solve_sym2, tool_velocity_kernel
 from rtctrl.model.trajectory import Reference
 
 _NO_SOLVER = int(SolverStatus.NONE)
@@ -46,6 +47,16 @@ def computed_torque_into(robot: Robot, px: float, py: float, vx: float, vy: floa
     as floats: one model evaluation (:meth:`~rtctrl.model.dynamics.Dynamics.terms`), no array made.
     RT-safe."""
     mxx, mxy, myy, dxx, dxy, dyx, dyy, g = robot.terms(px, py, vx, vy)
+    computed_torque_law(mxx, mxy, myy, dxx, dxy, dyx, dyy, g, px, py, vx, vy, ref, kp, kd, out)
+
+
+def computed_torque_law(mxx: float, mxy: float, myy: float, dxx: float, dxy: float, dyx: float, dyy: float,
+                        g: tuple[float, ...], px: float, py: float, vx: float, vy: float, ref: tuple[float, ...],
+                        kp: float, kd: float, out: np.ndarray) -> None:
+    """The law on the model terms at the state (M, D = C + G^T B_f G, the rows g of G as
+    :meth:`~rtctrl.model.dynamics.Dynamics.terms` gives them) into ``out`` (4,). Scalar
+    arithmetic only: :func:`computed_torque_into` runs it in Python, :func:`ct_cycle` compiled
+    (the same floats). RT-safe."""
     ax = ref[4] + kd * (ref[2] - vx) + kp * (ref[0] - px)
     ay = ref[5] + kd * (ref[3] - vy) + kp * (ref[1] - py)
     fx = mxx * ax + mxy * ay + dxx * vx + dxy * vy
@@ -59,6 +70,39 @@ def computed_torque_into(robot: Robot, px: float, py: float, vx: float, vy: floa
     out[1] = g[2] * lx + g[3] * ly
     out[2] = g[4] * lx + g[5] * ly
     out[3] = g[6] * lx + g[7] * ly
+
+
+#: what :func:`ct_cycle` calls (:func:`rtctrl.jit.compiled`'s ``calls``)
+KERNELS = (fk_kernel, tool_velocity_kernel, leg_kernel, solve_sym2, normal_add, terms_kernel, computed_torque_law,
+           saturate_kernel)
+
+
+def ct_cycle(theta: np.ndarray, theta_dot: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.ndarray,
+             dyn: np.ndarray, ref: tuple[float, ...], kp: float, kd: float, u_max: float, x: np.ndarray,
+             u: np.ndarray) -> bool:
+    """The cycle of :class:`ComputedTorqueController` as one compiled call: FK of theta (4,) rad, the
+    tool velocity from theta_dot (4,) rad/s, the model terms, the law, the limit, into x (4,) and
+    u (4,); the kernels the Python path calls one by one (:func:`~rtctrl.model.kinematics.fk_kernel`,
+    :func:`~rtctrl.model.kinematics.tool_velocity_kernel`, :func:`~rtctrl.model.dynamics.terms_kernel`,
+    :func:`computed_torque_law`, :func:`~rtctrl.control.torque_limits.saturate_kernel`), in its
+    order: the same floats. ``legs, kin, dyn``: :meth:`~rtctrl.model.robot.Robot.kernel_arrays`.
+    False (x, u untouched) where a pose is singular: the Python path then raises its detailed error."""
+    status, px, py = fk_kernel(theta, fk_iterations, legs, kin)
+    if status != 0:
+        return False
+    status, vx, vy = tool_velocity_kernel(px, py, theta_dot, legs, kin)
+    if status != 0:
+        return False
+    t = terms_kernel(px, py, vx, vy, legs, dyn)
+    if t[0] != 0.0:
+        return False
+    x[0] = px
+    x[1] = py
+    x[2] = vx
+    x[3] = vy
+    computed_torque_law(t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8:], px, py, vx, vy, ref, kp, kd, u)
+    saturate_kernel(u, u_max)
+    return True
 
 
 class ComputedTorqueController(Controller):
@@ -86,6 +130,18 @@ class ComputedTorqueController(Controller):
         #: one reused record, and a store into a view costs a fraction of rec[name] = ...
         self._rec: Any = None
         self._fields: tuple[np.ndarray, ...] = ()
+        #: the whole cycle as one compiled call (:func:`ct_cycle`) on a compiled model, else None
+        self._cycle: Any = None
+        if getattr(robot, "compiled", False):
+            from rtctrl.jit import compiled
+
+            self._arrays = robot.kernel_arrays()
+            home = self._arrays[0][:, 3].copy()                  # the drives' home angles: a regular pose
+            robot.fk(home)                                       # the model's kernels first: linked as they are
+            robot.tool_velocity(robot.fk(home), np.zeros(4))
+            robot.terms(0.0, 0.0, 0.0, 0.0)
+            self._cycle = compiled(ct_cycle, home, np.zeros(4), 3, *self._arrays, (0.0,) * 6, self.kp, self.kd,
+                                   self.u_max, np.zeros(4), np.zeros(4), calls=KERNELS)
 
     def reset(self, theta0: np.ndarray, t0: float) -> None:
         """Start from the drive angles theta0 (4,) rad (at rest).
@@ -96,20 +152,26 @@ class ComputedTorqueController(Controller):
         self._x[2:] = 0.0
 
     def update(self, k: int, fb: Any, rec: Any) -> np.ndarray:
-        """One cycle: FK + LS velocity, computed torque, limiting. RT-safe (the first cycle with a
-        new record makes its field views)."""
-        robot, x, u = self.robot, self._x, self._u
-        robot.fk_into(fb.angle, self._p)
-        robot.tool_velocity_into(self._p, fb.velocity, self._v)
+        """One cycle: FK + LS velocity, computed torque, limiting; one compiled call (:func:`ct_cycle`),
+        or the pieces (without a compiled model, and to raise the detailed error of a singular pose:
+        the same floats either way). RT-safe (the first cycle with a new record makes its field views)."""
+        x, u = self._x, self._u
         ref = self.reference.sample_floats(k * self.Ts)
-        px, py, vx, vy = x.tolist()
-        computed_torque_into(robot, px, py, vx, vy, ref, self.kp, self.kd, u)
-        saturate(u, self.u_max)
+        cycle = self._cycle
+        if cycle is None or not cycle(as_vector4(fb.angle, "fk: drive angles theta"),
+                                      as_vector4(fb.velocity, "tool_velocity: drive rates theta_dot"), 3,
+                                      *self._arrays, ref, self.kp, self.kd, self.u_max, x, u):
+            robot = self.robot
+            robot.fk_into(fb.angle, self._p)
+            robot.tool_velocity_into(self._p, fb.velocity, self._v)
+            px, py, vx, vy = x.tolist()
+            computed_torque_into(robot, px, py, vx, vy, ref, self.kp, self.kd, u)
+            saturate(u, self.u_max)
         if rec is not None:
             if rec is not self._rec:
                 self._rec, self._fields = rec, (rec["y"], rec["xhat"], rec["r"], rec["u_r"], rec["u_a"], rec["u"])
             y, xhat, r, u_r, u_a, u_rec = self._fields
-            y[0], y[1] = px, py
+            y[:] = self._p
             xhat[:] = x
             r[0], r[1] = ref[0], ref[1]
             u_r[:] = u

@@ -48,6 +48,21 @@ def saturate(u: np.ndarray, u_max: float) -> float:
     return 1.0
 
 
+def saturate_kernel(u: np.ndarray, u_max: float) -> None:
+    """:func:`saturate` for compiled callers (:func:`~rtctrl.control.computed_torque.ct_cycle`):
+    the same peak (``max`` keeps the first of equal or unordered values: NaN first is kept, a later
+    NaN is passed over) and the same products. RT-safe."""
+    peak = abs(u[0])
+    for i in range(1, u.shape[0]):
+        a = abs(u[i])
+        if a > peak:
+            peak = a
+    if peak > u_max:
+        s = u_max / peak
+        for i in range(u.shape[0]):
+            u[i] *= s
+
+
 class HorizonBox:
     """min ½UᵀHU − gᵀU s.t. lb <= U <= ub (Nm,) by DAQP, one workspace for every cycle.
 

@@ -97,7 +97,8 @@ _KEEP_MAX = 2_000_000
 #: Controller calls before the first cycle (results discarded, estimate reset after them).
 _WARM_UP = 3
 #: Noted cycles from which the loop accounts its statistics (:meth:`DeadlineStats.flush`) where
-#: a cycle leaves the time for it (every cycle on the simulated clock).
+#: a cycle leaves the time for it, one chunk at a time (on the simulated clock, which has no
+#: deadline to keep: all of them at once, a quarter of the cost per cycle; the same statistics).
 _STATS_FLUSH_AT = 256
 #: Extra periods after the stop during which the final drive states are read.
 _SETTLE_CYCLES = 5
@@ -382,6 +383,7 @@ class CycleLoop:
         write = TimeBudget()                        # the write's duration: reserved before the deadline
         flush = TimeBudget()                        # the statistics' accounting: made where it fits
         flush.observe(self.flush_cost)              # seeded by the warm-up's chunk, never from 0
+        chunk = None if clock.simulated else STATS_CHUNK
         t_cmd = now_ = clock.now()                  # when the drives got their newest command
         t_prev = now_ - period                      # the previous cycle's wake-up
         k_traj = 0                                  # trajectory clock (cycles)
@@ -520,7 +522,7 @@ class CycleLoop:
                 if stats.pending >= _STATS_FLUSH_AT:   # one bounded chunk, in the time left before the
                     t_flush = now()                    # next deadline (with a margin: twice the budget)
                     if t_deadline + period - t_flush > 2.0 * flush.value:
-                        stats.flush(STATS_CHUNK)
+                        stats.flush(chunk)
                         flush.observe(now() - t_flush)
                     else:
                         flush.shrink()                 # tried again soon (a full buffer accounts one chunk)

@@ -55,8 +55,9 @@ class LoopConfig:
                                      "declare the estimator diverged", ge=1)
     on_divergence: str = setting("stop", doc="what a divergence does: stop = safety stop; warn = record one event, "
                                  "count the diverged cycles and continue", choices=("stop", "warn"))
-    gc: str = setting("disable", doc="garbage collector during the run: disable = collect, freeze and disable; "
-                      "freeze = collect and freeze, automatic collection stays on; default = leave it alone",
+    gc: str = setting("disable", doc="garbage collector during a daemon run (offline runs leave it alone): "
+                      "disable = collect, freeze and disable; freeze = collect and freeze, automatic collection "
+                      "stays on; default = leave it alone",
                       choices=("disable", "freeze", "default"))
     duration: float | None = setting(None, unit="s", doc="run length (null = until the trajectory ends); at most "
                                      "a week: a longer daemon run is a restart", gt=0.0, le=MAX_DURATION)
