@@ -173,7 +173,8 @@ class DriveSet(ABC):
 
         Raises :class:`DriveStateError` unless ACTIVE, :class:`DriveError` for a NaN entry
         (refused before any frame or plant step: clipping would pass NaN through; an infinite
-        entry is clipped to the limit like any other).
+        entry is clipped to the limit like any other; nothing is held afterwards) and for
+        anything but n torques in one dimension.
         """
         if self._state != DriveState.ACTIVE:
             raise DriveStateError(f"write() refused in state {self._state.name}: commands need ACTIVE")
@@ -181,9 +182,10 @@ class DriveSet(ABC):
         low = -lim
         # np.clip's values (NaN passes through, +-inf to the limit) on the n floats: two ufuncs with a
         # scalar bound and an out= cost several times the comparisons
-        clipped = [lim if v > lim else low if v < low else v for v in np.asarray(torque, dtype=float).tolist()]
-        if len(clipped) != self.n:
-            raise DriveError(f"write() needs {self.n} torques, got {len(clipped)}")
+        values = np.asarray(torque, dtype=float)
+        if values.shape != (self.n,):
+            raise DriveError(f"write() needs {self.n} torques in one dimension, got shape {values.shape}")
+        clipped = [lim if v > lim else low if v < low else v for v in values.tolist()]
         if not math.isfinite(sum(clipped)):   # bounded by n lim once clipped: a NaN (or an absurd limit)
             self._u[:] = 0.0                  # nothing held: a skipped period after this gets zero torque
             raise DriveError(f"write() refused non-finite torque {np.asarray(torque, float).tolist()} N m")

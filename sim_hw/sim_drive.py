@@ -28,7 +28,10 @@ if TYPE_CHECKING:
 
 
 class SimDriveSet(DriveSet):
-    """``n`` simulated drives on one plant (``plant_factory()`` builds it at configure()).
+    """``n`` simulated drives on one plant (``plant_factory()`` builds it at configure()): the
+    :class:`sim_hw.plant.Plant` interface this backend reads, ``step(u)``,
+    ``encoder_angles_into(out)``, ``drive_velocities_into(out)``, ``applied_torque`` and
+    ``restart_disturbance()``.
 
     ``owned`` objects are ``close()``d at shutdown. RT-safe: ``read``, ``write``,
     ``quick_stop`` (see :class:`drivers.base.DriveSet`).

@@ -303,9 +303,12 @@ def test_the_robot_sized_riccati_kernel_is_the_general_one_bitwise():
             J = fn(*args, np.zeros(riccati.work_size(n, m, p, N)), U, H)
             got.append((J, U.tolist(), H.tolist()))
         assert got[0] == got[1], trial
-    with pytest.raises(ValueError, match="riccati_robot"):
+    with pytest.raises(ValueError, match="mismatched sizes"):          # other sizes: refused, compiled
         robot(np.eye(3), np.eye(3, 4), *args[2:], np.zeros(riccati.work_size(3, 4, 2, N)), np.zeros(N * 4),
               np.zeros((4, 4)))
+    for fn in (robot, general):                                       # a short scratch: refused too
+        with pytest.raises(ValueError, match="mismatched sizes"):
+            fn(*args, np.zeros(riccati.work_size(n, m, p, N) - 1), np.zeros(N * m), np.zeros((m, m)))
     C = rng.standard_normal((3, 4))                                   # three outputs: the general kernel
     fast, qr = (MpcProblem(C, 4, 6, (1.0, 1.5, 0.5), (0.1,) * 4, solver=s) for s in ("riccati", "qr"))
     assert fast.riccati._fn.py_func.__code__ is riccati.riccati_kernel.__code__

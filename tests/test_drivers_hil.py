@@ -35,8 +35,9 @@ def _config(**drives):
                                drives=dataclasses.replace(cfg.drives, channel=f"hil-{uuid.uuid4().hex}", **drives))
 
 
-def _run(cfg):
-    """Closed loop read -> computed torque -> write; returns true tool positions, references, torques."""
+def _run(cfg, ctl=None):
+    """Closed loop read -> ``ctl`` (default: computed torque) -> write; returns true tool positions,
+    references, torques."""
     robot, ref = Robot(cfg.robot), Reference(cfg.trajectory)
     plants = []
 
@@ -49,7 +50,7 @@ def _run(cfg):
         drives.configure()
         drives.activate()
         plant = plants[0]
-        ctl = ComputedTorqueController(robot, ref, cfg.loop.period)
+        ctl = ctl or ComputedTorqueController(robot, ref, cfg.loop.period)
         fb = drives.read()
         ctl.reset(fb.angle, 0.0)
         P, PD, U = np.empty((STEPS, 2)), np.empty((STEPS, 2)), np.empty((STEPS, 4))
@@ -113,3 +114,24 @@ def test_shutdown_before_configure_releases_the_emulated_drives():
     drives.shutdown()
     assert not emu.serving and drives.state == DriveState.SHUTDOWN
     drives.shutdown()
+
+
+def test_the_compiled_cycles_over_can_give_the_pieces_floats_bitwise():
+    """Over the bus (quantised torques, encoder counts, differenced velocities) the compiled cycles see the
+    same float64 feedback arrays as on the sim backend: the default MPC kind (mpc_cycle) and computed
+    torque (ct_cycle) command bitwise the torques of the same controllers with the compiled cycle off."""
+    from control_fixtures import classical_gains, make
+
+    cfg = _config()
+    mpc_cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, kind="mpc_ha_reference"))
+    gains = classical_gains(mpc_cfg)
+    robot, ref = Robot(cfg.robot), Reference(cfg.trajectory)
+    for build in (lambda: make(mpc_cfg, gains),
+                  lambda: ComputedTorqueController(robot, ref, cfg.loop.period)):
+        fused, pieces = build(), build()
+        assert fused._cycle is not None
+        pieces._cycle = None
+        P_fused, _, U_fused = _run(cfg, fused)
+        P_pieces, _, U_pieces = _run(cfg, pieces)
+        assert np.abs(U_fused).max() > 1e-3                  # the drives were really driven
+        assert U_fused.tolist() == U_pieces.tolist() and P_fused.tolist() == P_pieces.tolist()

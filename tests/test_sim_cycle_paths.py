@@ -124,16 +124,18 @@ def test_controller_record_views_follow_a_new_record():
 def test_write_clips_as_np_clip_and_refuses_nan():
     cfg = dataclasses.replace(config.default(), disturbance=dataclasses.replace(config.default().disturbance,
                                                                                  enabled=False))
+    cfg = dataclasses.replace(cfg, plant=dataclasses.replace(cfg.plant, torque_limit=100.0))  # the plant clips nothing
     drives = assembly.open_drives(cfg)
     drives.configure()
     drives.activate()
     lim = drives.torque_limit
+    assert drives.plant.u_limit > 10 * lim
     rng = np.random.default_rng(2)
     cases = [np.array([np.inf, -np.inf, -0.0, 0.0]), np.array([lim, -lim, 2 * lim, -2 * lim])]
     cases += [rng.uniform(-0.02, 0.02, 4) * 10.0 ** rng.integers(0, 3) for _ in range(20)]
     for u in cases:
         drives.write(u)
-        got = drives.plant.applied_torque       # the plant's limit is the same u_max: the clipped command
+        got = drives.plant.applied_torque       # the plant's limit is far above: the drive set's clip alone
         want = np.clip(u, -lim, lim)
         assert got.tolist() == want.tolist() and np.signbit(got).tolist() == np.signbit(want).tolist()
         drives.write(np.zeros(4))
@@ -146,15 +148,17 @@ def test_write_clips_as_np_clip_and_refuses_nan():
 
 
 def test_write_refuses_a_wrong_count_and_holds_nothing_after_a_nan():
-    """A command of the wrong length is refused by name; after a refused NaN command the held command
-    (what a skipped period applies) is zero, not the refused one nor the one before."""
+    """A command of another shape is refused by name (the clip must not broadcast a scalar to every
+    drive); after a refused NaN command the held command (what a skipped period applies) is zero,
+    not the refused one nor the one before."""
     cfg = dataclasses.replace(config.default(), disturbance=dataclasses.replace(config.default().disturbance,
                                                                                  enabled=False))
     drives = assembly.open_drives(cfg)
     drives.configure()
     drives.activate()
-    with pytest.raises(DriveError, match="needs 4 torques, got 3"):
-        drives.write(np.zeros(3))
+    for wrong in (np.zeros(3), np.zeros((4, 1)), np.float64(0.1)):
+        with pytest.raises(DriveError, match=r"needs 4 torques in one dimension, got shape"):
+            drives.write(wrong)
     drives.write(np.full(4, 0.1))
     with pytest.raises(DriveError, match="non-finite torque"):
         drives.write(np.array([0.2, np.nan, 0.2, 0.2]))
@@ -164,9 +168,12 @@ def test_write_refuses_a_wrong_count_and_holds_nothing_after_a_nan():
 
 
 def test_saturate_kernel_is_saturate_bitwise():
-    """The compiled cycle's limit (interpreted here; compiled inside ct_cycle, run by the closed-loop test
-    below) scales as saturate does, including where a NaN stands first or later."""
+    """The compiled cycle's limit, interpreted and compiled, scales as saturate does, including where a
+    NaN stands first or later and for infinite entries."""
     from rtctrl.control.torque_limits import saturate, saturate_kernel
+    from rtctrl.jit import compiled
+
+    kernel = compiled(saturate_kernel, np.zeros(4), 1.0)
 
     rng = np.random.default_rng(5)
     cases = [rng.uniform(-3, 3, 4) for _ in range(200)] + [np.array([0.5, -0.5, 0.2, 0.0]), np.zeros(4)]
@@ -174,11 +181,14 @@ def test_saturate_kernel_is_saturate_bitwise():
         u = rng.uniform(-3, 3, 4)
         u[pos] = np.nan
         cases.append(u)
+    cases += [np.array([np.inf, 0.5, -0.2, 0.0]), np.array([0.1, -np.inf, 0.2, 0.3])]
     for u in cases:
-        a, b = u.copy(), u.copy()
-        saturate(a, 1.0)
-        saturate_kernel(b, 1.0)
-        assert np.array_equal(a, b, equal_nan=True), u
+        a, b, c = u.copy(), u.copy(), u.copy()
+        with np.errstate(invalid="ignore"):              # an infinite peak: s = 0, and inf * 0 is NaN
+            saturate(a, 1.0)
+            saturate_kernel(b, 1.0)
+        kernel(c, 1.0)
+        assert np.array_equal(a, b, equal_nan=True) and np.array_equal(a, c, equal_nan=True), u
 
 
 def _ct_closed_loop(cfg, ctl, steps):
@@ -258,7 +268,9 @@ def test_an_offline_run_leaves_the_garbage_collector_alone():
 
 def test_the_offline_statistics_accounted_at_once_are_the_records_statistics():
     """On the simulated clock the loop accounts all noted cycles at each flush (no deadline to keep):
-    its statistics are those of its records (the same summary, exact percentiles included)."""
+    its statistics are those of its records (the same summary, exact percentiles included). An
+    invariance check (the accounting does not depend on the chunks: tests/test_loop_stats.py);
+    what it guards is that no noted cycle is lost or counted twice at the larger flushes."""
     from rtctrl.loop.stats import deadline_stats
 
     cfg = config.load(None, ["controller.kind=computed_torque"])

@@ -137,8 +137,7 @@ class ComputedTorqueController(Controller):
 
             self._arrays = robot.kernel_arrays()
             home = self._arrays[0][:, 3].copy()                  # the drives' home angles: a regular pose
-            robot.fk(home)                                       # the model's kernels first: linked as they are
-            robot.tool_velocity(robot.fk(home), np.zeros(4))
+            robot.tool_velocity(robot.fk(home), np.zeros(4))     # the model's kernels first: linked as they are
             robot.terms(0.0, 0.0, 0.0, 0.0)
             self._cycle = compiled(ct_cycle, home, np.zeros(4), 3, *self._arrays, (0.0,) * 6, self.kp, self.kd,
                                    self.u_max, np.zeros(4), np.zeros(4), calls=KERNELS)

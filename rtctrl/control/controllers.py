@@ -12,8 +12,9 @@ Every controller runs the same cycle (:meth:`EstimatingController.update`)::
 and writes y, xhat (= x̂_{k|k}), r (= r_k), u_r, u_a, u, solver_status, sqrt_j into the
 cycle record. :meth:`update` is RT-safe (preallocated arrays; numpy/LAPACK and the compiled
 kernels, compiled or loaded when the controller is made, before its first cycle). The MPC
-kinds with the ``riccati`` solver and the box on the first move run the whole cycle as one
-compiled call (:mod:`rtctrl.control.cycle`), the same floats. Whether the estimate stays
+kinds with the ``riccati`` solver and the box on the first move (on the robot's problem sizes,
+which every kind has) run the whole cycle as one compiled call (:mod:`rtctrl.control.cycle`),
+the same floats. Whether the estimate stays
 plausible is judged by the loop's supervisor from the record (y, xhat).
 
 Why so few numpy calls per cycle: on length-4 arrays a numpy call costs ~1-6 µs of Python and
@@ -34,7 +35,6 @@ from rtctrl.control.cycle import FK_FAILED, MODEL_FAILED, SOLVED, compiled_cycle
 from rtctrl.control.estimator import Estimator
 from rtctrl.control.ha_laws import AttenuationController, ReferenceLaw
 from rtctrl.control.mpc import MpcProblem
-from rtctrl.control.riccati import ROBOT_SIZES
 from rtctrl.control.torque_limits import TorqueLimiter, saturate
 from rtctrl.errors import ControlError
 from rtctrl.model.kinematics import as_vector4
@@ -290,7 +290,7 @@ class MpcController(EstimatingController):
         self._cycle = None
         ric = problem.riccati
         if (ric is not None and limiter.limits == "first_move" and limiter.u_max == self.u_max
-                and (ric.n, ric.m, ric.p) == ROBOT_SIZES and getattr(robot, "compiled", False)):
+                and ric.robot_sized and getattr(robot, "compiled", False)):
             self._head = (3, *robot.kernel_arrays(), *estimator.kernel_arrays()[:8], self.Ts, self.A, self.B)
             wy, qy, qd, qu, kx, kr, wk, huu = ric.kernel_arrays()
             self._tail = (wy, qy, qd, qu, kx, kr, wk, problem.U, huu, self.u_max, fallback is not None,

@@ -1,7 +1,8 @@
 """The MPC cycle as one compiled kernel: FK -> correct -> model -> Riccati solve -> plan kept -> predict.
 
-:class:`~rtctrl.control.controllers.MpcController` with the ``riccati`` solver and the box on
-the first move runs its cycle (the controllers module docstring) through :func:`mpc_cycle`:
+:class:`~rtctrl.control.controllers.MpcController` with the ``riccati`` solver, the box on
+the first move and the robot's problem sizes (:data:`~rtctrl.control.riccati.ROBOT_SIZES`)
+runs its cycle (the controllers module docstring) through :func:`mpc_cycle`:
 the kernels the pieces run one by one (:func:`~rtctrl.model.kinematics.fk_kernel`, the
 estimator's :func:`~rtctrl.control.estimator.correct_kernel`, the model terms and their ZOH,
 the Riccati recursion, :func:`keep_plan`,
@@ -24,7 +25,7 @@ from typing import Any, Callable
 import numpy as np
 
 from rtctrl.control.estimator import correct_kernel, predict_kernel
-from rtctrl.control.riccati import riccati_robot, riccati_steps
+from rtctrl.control.riccati import riccati_robot, riccati_steps, work_size
 from rtctrl.model.discretisation import mul_pair, sdc_blocks, sdc_zoh_into
 from rtctrl.model.dynamics import terms_kernel
 from rtctrl.model.kinematics import fk_kernel, normal_add, solve_sym2
@@ -68,7 +69,7 @@ def keep_plan(U: np.ndarray, first: np.ndarray, u_max: float, A: np.ndarray, B: 
 
 #: what :func:`mpc_cycle` calls (:func:`rtctrl.jit.compiled`'s ``calls``)
 KERNELS = (fk_kernel, solve_sym2, normal_add, correct_kernel, terms_kernel, sdc_zoh_into, sdc_blocks, mul_pair,
-           riccati_robot, riccati_steps, keep_plan, predict_kernel)
+           riccati_robot, riccati_steps, work_size, keep_plan, predict_kernel)
 
 
 def mpc_cycle(theta: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.ndarray, dyn: np.ndarray,

@@ -60,11 +60,8 @@ def riccati_robot(A: np.ndarray, B: np.ndarray, x: np.ndarray, R: np.ndarray, Wy
     """:func:`riccati_kernel` for the robot's sizes (:data:`ROBOT_SIZES`) as constants: compiled, the
     small loops have constant trip counts, which LLVM unrolls (0.7x the time of the general
     kernel at N = 20 on this host; the same operations in the same order, so bitwise its
-    results: tested). ValueError for other sizes (compiled without bounds checks: it must not
-    index past an array)."""
+    results: tested). ValueError for arrays of other sizes (:func:`riccati_steps`)."""
     n, m, p = ROBOT_SIZES
-    if A.shape[0] != n or A.shape[1] != n or B.shape[0] != n or B.shape[1] != m or Wy.shape[0] != p:
-        raise ValueError("riccati_robot: A (4, 4), B (4, 4) and Wy (2, 4) only (riccati_kernel takes any sizes)")
     return riccati_steps(n, m, p, A, B, x, R, Wy, qy, qd, qu, Kx, Kr, wk, U, Huu0)
 
 
@@ -77,8 +74,17 @@ def riccati_steps(n: int, m: int, p: int, A: np.ndarray, B: np.ndarray, x: np.nd
 
     Stacked form (few loop nests: fast to compile): Φ = [A B] (n, n+m), Ψ = [E F] (ρ, n+m); per
     step H = ΨᵀΨ + ΦᵀP Φ = [[H_xx, H_uxᵀ], [H_ux, H_uu]] and h = Ψᵀe_j + Φᵀq = [h_x; h_u].
+    ValueError where an array is not of these sizes (compiled without bounds checks: it must
+    not index past an array).
     """
     N = R.shape[0] - 1
+    if (A.shape[0] != n or A.shape[1] != n or B.shape[0] != n or B.shape[1] != m or x.shape[0] != n
+            or R.shape[1] != p or Wy.shape[0] != p or Wy.shape[1] != n or qy.shape[0] != p or qd.shape[0] != m
+            or qu.shape[0] != m or Kx.shape[0] != m or Kx.shape[1] != n or Kr.shape[0] != m or Kr.shape[1] != p
+            or wk.shape[0] < work_size(n, m, p, N) or U.shape[0] != N * m or Huu0.shape[0] != m
+            or Huu0.shape[1] != m):
+        raise ValueError("riccati: arrays of mismatched sizes (A, B (n, n), (n, m); x (n,); R (N+1, p); Wy (p, n); "
+                         "qy (p,); qd, qu (m,); Kx (m, n); Kr (m, p); wk >= work_size; U (N m,); Huu0 (m, m))")
     nm = n + m
     rho = p + 2 * m
     o = 0
@@ -225,7 +231,7 @@ def riccati_steps(n: int, m: int, p: int, A: np.ndarray, B: np.ndarray, x: np.nd
 
 
 def work_size(n: int, m: int, p: int, N: int) -> int:
-    """Floats of the kernel's scratch ``wk`` (the slices at the top of :func:`riccati_kernel`)."""
+    """Floats of the kernel's scratch ``wk`` (the slices at the top of :func:`riccati_steps`)."""
     nm, rho = n + m, p + 2 * m
     return 2 * n * nm + rho * nm + N * rho + 2 * nm * nm + N * m * nm + n * n + n + 2 * nm + m
 
@@ -241,7 +247,8 @@ def kernel(sizes: tuple[int, int, int] = ROBOT_SIZES) -> Callable[..., float]:
     fn = riccati_robot if tuple(sizes) == ROBOT_SIZES else riccati_kernel
     return compiled(fn, np.eye(n), np.eye(n, m), np.zeros(n), np.zeros((N + 1, p)), np.eye(p, n),
                     np.ones(p), np.ones(m), np.ones(m), np.zeros((m, n)), np.zeros((m, p)),
-                    np.zeros(work_size(n, m, p, N)), np.zeros(N * m), np.zeros((m, m)), calls=(riccati_steps,))
+                    np.zeros(work_size(n, m, p, N)), np.zeros(N * m), np.zeros((m, m)),
+                    calls=(riccati_steps, work_size))
 
 
 class RiccatiProblem:
@@ -270,6 +277,8 @@ class RiccatiProblem:
         self._wk = np.zeros(work_size(n, m, p, N))
         #: H_uu of step 0 of the last solve: the first move's Hessian W⁻¹ (m, m)
         self.first_hessian = np.zeros((m, m))
+        #: whether the problem has the robot's sizes (:func:`riccati_robot`, which the fused MPC cycle calls)
+        self.robot_sized = (n, m, p) == ROBOT_SIZES
         self._fn = kernel((n, m, p))
         # one call with this problem's own buffers: any specialisation is made now, not in a cycle
         self._fn(np.eye(n), np.zeros((n, m)), np.zeros(n), np.zeros((N + 1, p)), self._Wy, self._qy, self._qd,

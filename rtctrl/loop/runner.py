@@ -519,7 +519,7 @@ class CycleLoop:
                         reason = "safety"          # (no fault_reset can come without the sidecar)
                         break
                     running = False                # the command plane waits for fault_reset
-                if stats.pending >= _STATS_FLUSH_AT:   # one bounded chunk, in the time left before the
+                if stats.pending >= _STATS_FLUSH_AT:   # one bounded chunk (simulated: all), in the time left before the
                     t_flush = now()                    # next deadline (with a margin: twice the budget)
                     if t_deadline + period - t_flush > 2.0 * flush.value:
                         stats.flush(chunk)
