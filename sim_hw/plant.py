@@ -199,13 +199,14 @@ class Plant:
         return out
 
     def encoder_angles_into(self, out: np.ndarray) -> None:
-        """:meth:`encoder_angles` into ``out`` (4,) (the sim drives' feedback array): the same numpy
-        operations on the same operands, in place, so no array is made."""
+        """:meth:`encoder_angles` into ``out`` (4,) (the sim drives' feedback array), in place, so no
+        array is made. ``G.dot(w, out=)`` is the BLAS product ``G @ w`` computes (bitwise: tested) at
+        half the call's cost."""
         theta, G = self._geometry()
         if self._w_y is None:
             out[:] = theta
         else:
-            np.add(theta, np.matmul(G, self._w_y, out=self._gw), out=out)
+            np.add(theta, G.dot(self._w_y, out=self._gw), out=out)
         if self._enc_noise is not None:
             out += self._enc_noise
         q = self._quantum
@@ -215,4 +216,4 @@ class Plant:
 
     def drive_velocities_into(self, out: np.ndarray) -> None:
         """:meth:`drive_velocities` into ``out`` (4,), no array made."""
-        np.matmul(self._geometry()[1], self._v, out=out)
+        self._geometry()[1].dot(self._v, out=out)

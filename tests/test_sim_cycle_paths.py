@@ -61,6 +61,8 @@ def test_plant_sensors_and_force_equal_the_per_step_draws_bitwise():
             theta += s * rng.standard_normal(4)
             want = np.rint(theta / q) * q
             assert plant.encoder_angles().tolist() == want.tolist(), (run, k)
+            rates = plant.true.drive_jacobian(p) @ plant.state[2:]           # the product numpy's @ makes
+            assert plant.drive_velocities().tolist() == rates.tolist() and (k == 0 or np.abs(rates).max() > 0), (run, k)
             mxx, mxy, myy = plant.true.terms(*plant.state.tolist())[:3]
             ax, ay = d.sigma_a * float(w[0]), d.sigma_a * float(w[1])
             assert plant.external_force() == (mxx * ax + mxy * ay, mxy * ax + myy * ay)
