@@ -109,7 +109,8 @@ class Proc:
                                   stdin=subprocess.PIPE if stdin else subprocess.DEVNULL)
         self.lines: queue.Queue[str | None] = queue.Queue()
         self.out: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
 
     def _read(self) -> None:
         assert self.p.stdout is not None
@@ -139,6 +140,13 @@ class Proc:
         self._err.flush()
         return self.err_path.read_text()
 
+    def wait(self, timeout: float = TIMEOUT) -> int:
+        """The exit code, once the process has exited and every line it wrote is in :attr:`out` (the
+        reader thread reaches EOF after the exit: on a loaded machine, noticeably later)."""
+        code = self.p.wait(timeout)
+        self._reader.join(timeout)
+        return code
+
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 15.0) -> int:
         if self.p.poll() is None:
             self.p.send_signal(sig)
@@ -147,6 +155,9 @@ class Proc:
             except subprocess.TimeoutExpired:
                 self.p.kill()
                 self.p.wait()
+        # the last lines written before the exit may still be in the pipe: read them all (EOF) before
+        # anyone looks at self.out (a loaded machine schedules the reader late)
+        self._reader.join(timeout)
         if self._err is not subprocess.DEVNULL:
             self._err.close()
         return self.p.returncode
@@ -200,7 +211,7 @@ def test_daemon_completes_a_run_against_the_emulator_process(netns, tmp_path):
     emu = _emulator(netns, tmp_path, "emulate")
     daemon = netns(_run_cmd(2), stderr=tmp_path / "run.err")
     daemon.expect("drives enabled")
-    assert daemon.p.wait(TIMEOUT) == 0, daemon.stderr()
+    assert daemon.wait() == 0, daemon.stderr()
     assert any("completed after" in line for line in daemon.out), "".join(daemon.out)
     assert emu.p.poll() is None                           # the drives outlive their master
     assert emu.stop() == 0
@@ -231,7 +242,7 @@ def test_stopped_daemon_drives_quick_stop_by_themselves(netns, tmp_path):
         time.sleep(max(0.0, t_stop + STALL - time.time()))   # the stall itself: the stimulus, not a wait
     finally:
         daemon.p.send_signal(signal.SIGCONT)
-    rc = daemon.p.wait(TIMEOUT)
+    rc = daemon.wait()
     err = daemon.stderr()
     listener.stop()
     assert emu.stop() == 0
