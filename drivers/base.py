@@ -188,7 +188,7 @@ class DriveSet(ABC):
         clipped = [lim if v > lim else low if v < low else v for v in values.tolist()]
         if not math.isfinite(sum(clipped)):   # bounded by n lim once clipped: a NaN (or an absurd limit)
             self._u[:] = 0.0                  # nothing held: a skipped period after this gets zero torque
-            raise DriveError(f"write() refused non-finite torque {np.asarray(torque, float).tolist()} N m")
+            raise DriveError(f"write() refused non-finite torque {values.tolist()} N m")
         u = self._u
         u[:] = clipped
         self._write(u)

@@ -136,7 +136,7 @@ class ComputedTorqueController(Controller):
             from rtctrl.jit import compiled
 
             self._arrays = robot.kernel_arrays()
-            home = self._arrays[0][:, 3].copy()                  # the drives' home angles: a regular pose
+            home = robot.home_angles()
             robot.tool_velocity(robot.fk(home), np.zeros(4))     # the model's kernels first: linked as they are
             robot.terms(0.0, 0.0, 0.0, 0.0)
             self._cycle = compiled(ct_cycle, home, np.zeros(4), 3, *self._arrays, (0.0,) * 6, self.kp, self.kd,

@@ -295,7 +295,7 @@ class MpcController(EstimatingController):
             wy, qy, qd, qu, kx, kr, wk, huu = ric.kernel_arrays()
             self._tail = (wy, qy, qd, qu, kx, kr, wk, problem.U, huu, self.u_max, fallback is not None,
                           *self.anytime.keep_arrays(), self._y, self.u, self.u_r, *estimator.kernel_arrays()[8:])
-            home = robot.kernel_arrays()[0][:, 3].copy()
+            home = robot.home_angles()
             x0 = np.concatenate([robot.fk(home), np.zeros(2)])   # compiles (or loads) the model's kernels
             robot.sdc_discrete_into(x0, self.Ts, np.zeros((4, 4)), np.zeros((4, 4)))  # first: linked as they are
             own = tuple(a.copy(order="K") if isinstance(a, np.ndarray) else a

@@ -223,6 +223,11 @@ class Kinematics:
         e = np.stack([np.cos(psi), np.sin(psi)], axis=-1)
         return self.anchors + self.l1 * c + self.l2 * e - np.asarray(p, dtype=float)[..., None, :]
 
+    def home_angles(self) -> np.ndarray:
+        """The drive angles theta (4,) rad at the home pose p = 0 (a new array): a regular pose, on
+        which the compiled kernels are warmed before the first cycle."""
+        return self._theta_home.copy()
+
     def fk(self, theta: np.ndarray, iterations: int = 3) -> np.ndarray:
         """Tool position p (2,) m (a new array) from the four drive angles theta (4,) rad.
 
@@ -246,7 +251,7 @@ class Kinematics:
         it was when fk raises): no array allocated for a C-contiguous float64 theta. RT-safe (as
         :meth:`fk`)."""
         if self._fk is None:
-            self._fk = self._kernel(fk_kernel, self._kernel_legs[:, 3].copy(), 3, self._kernel_legs, self._kernel_k,
+            self._fk = self._kernel(fk_kernel, self.home_angles(), 3, self._kernel_legs, self._kernel_k,
                                     calls=(solve_sym2, normal_add))
         t = as_vector4(theta, "fk: drive angles theta")
         status, px, py = self._fk(t, iterations, self._kernel_legs, self._kernel_k)
