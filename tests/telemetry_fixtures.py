@@ -2,8 +2,10 @@
 Sidecar, zenoh client sessions, a collector of everything published. No mocks."""
 from __future__ import annotations
 
+import itertools
 import json
 import multiprocessing as mp
+import os
 import socket
 import threading
 import time
@@ -21,10 +23,43 @@ STATE = {"INACTIVE": 1, "ACTIVE": 2, "FAULT": 3}
 PUSHED, SIDECAR_PID, LOST, RESTARTS, HANDLED = range(5)
 
 
+#: ports each test process draws from, below the kernel's ephemeral range (see :func:`free_port`)
+_PORT_BLOCK = 400
+_PORT_BASE = 20000
+_ports_given = itertools.count()
+
+
+def _port_block() -> range:
+    """This process's own block: one per pytest-xdist worker ("gw3" -> block 4), block 0 otherwise."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    index = int(worker[2:]) + 1 if worker.startswith("gw") and worker[2:].isdigit() else 0
+    start = _PORT_BASE + index * _PORT_BLOCK
+    ephemeral_low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    if start + _PORT_BLOCK > ephemeral_low:
+        raise RuntimeError(f"test port block {start}..{start + _PORT_BLOCK} reaches the ephemeral range "
+                           f"(from {ephemeral_low}): too many xdist workers")
+    return range(start, start + _PORT_BLOCK)
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback TCP port that binds now and that no other test process of this run is handed.
+
+    ``bind(0)`` picks from the kernel's ephemeral range, the range outgoing connections take their source
+    ports from, and it is free for every worker alike: between the pick and the daemon's bind, a parallel
+    test's zenoh connection or pick may take it (CI: "Address already in use"). So each pytest-xdist
+    worker walks its own block below that range, starting at an offset from its pid (two runs side by
+    side rarely meet), and skips a port that does not bind without SO_REUSEADDR (listened on, or still
+    in TIME_WAIT)."""
+    block = _port_block()
+    for _ in range(len(block)):
+        port = block[(os.getpid() + next(_ports_given)) % len(block)]
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError(f"no free loopback port in {block}")
 
 
 def nonce() -> bytes:
@@ -274,4 +309,9 @@ def send(z: zenoh.Session, key: str, payload: bytes | None = None, timeout: floa
 
 
 def shm_segments() -> set[str]:
-    return {p.name for p in Path("/dev/shm").iterdir() if p.name.startswith("rtctrl-")}
+    """The rtctrl segments this process created (its pid leads the name): other xdist workers create and
+    remove theirs meanwhile, so a machine-wide listing would not say what this test left."""
+    from rtctrl.telemetry.ring import SHM_PREFIX
+
+    own = f"{SHM_PREFIX}{os.getpid()}-"
+    return {p.name for p in Path("/dev/shm").iterdir() if p.name.startswith(own)}

@@ -14,7 +14,6 @@ import importlib.metadata
 import importlib.util
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -25,17 +24,12 @@ import pytest
 
 from rtctrl import __version__, config
 from rtctrl.errors import ConfigError
+from telemetry_fixtures import free_port
 from timing_fixtures import LIFTED_TIMING
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ("rtctrl", "drivers", "sim_hw", "config", "pyproject.toml", "README.md", "LICENSE")
 SHIPPED = ("default", "hil-udp", "hil-virtual", "socketcan")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _can_build_offline() -> bool:
@@ -120,7 +114,7 @@ def test_show_default_then_run_it_from_an_unrelated_folder(installed, tmp_path):
     assert proc.returncode == 0, proc.stderr
     (tmp_path / "mine.yaml").write_text(proc.stdout)
     assert proc.stdout == (ROOT / "config" / "default.yaml").read_text()
-    port = _free_port()              # 7447 may be held by a parallel test run
+    port = free_port()              # 7447 may be held by a parallel test run
     run = _rtctrl(installed, tmp_path, "run", "--config", "mine.yaml", "--duration", "3",
                   "--set", f"telemetry.listen=[tcp/127.0.0.1:{port}]", *[f"--set={s}" for s in LIFTED_TIMING])
     assert run.returncode == 0, run.stderr

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from telemetry_fixtures import free_port
 from timing_fixtures import LIFTED_TIMING
 
 #: machine-wide state (/dev/shm segments, loopback daemons) or load-sensitive: the serial phase of the
@@ -28,12 +28,6 @@ pytestmark = pytest.mark.serial
 
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait(cond, what: str, timeout: float = 60.0) -> None:
@@ -45,7 +39,7 @@ def _wait(cond, what: str, timeout: float = 60.0) -> None:
 
 
 def test_daemon_streams_answers_and_obeys_stop(tmp_path):
-    sub_port, daemon_port = _free_port(), _free_port()
+    sub_port, daemon_port = free_port(), free_port()
     conf = zenoh.Config()
     for key, value in (("mode", "peer"), ("listen/endpoints", [f"tcp/127.0.0.1:{sub_port}"]),
                        ("connect/endpoints", []), ("scouting/multicast/enabled", False),
