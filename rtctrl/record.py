@@ -111,3 +111,59 @@ SAFETY: dict[int, str] = {int(s): s.name.lower() for s in SafetyCode}
 def new_records(n: int) -> np.ndarray:
     """A zeroed, preallocated array of ``n`` cycle records (shape (n,))."""
     return np.zeros(n, dtype=CYCLE_DTYPE)
+
+
+def _offset(name: str) -> int:
+    """Byte offset of field ``name`` in :data:`CYCLE_DTYPE`."""
+    fields = CYCLE_DTYPE.fields
+    assert fields is not None
+    return int(fields[name][1])
+
+
+#: the fields a controller fills in each cycle record, in :func:`store_control_fields`' order
+CONTROL_FIELDS = ("y", "xhat", "r", "u_r", "u_a", "u", "solver_status", "sqrt_j")
+#: (byte offset, byte size) of each of :data:`CONTROL_FIELDS` in :data:`CYCLE_DTYPE`: where a compiled
+#: cycle writes them (:func:`store_control_fields`)
+CONTROL_LAYOUT = np.array([(_offset(f), CYCLE_DTYPE[f].itemsize) for f in CONTROL_FIELDS], dtype=np.int64)
+
+
+def record_bytes(rec: np.void | np.ndarray | None) -> np.ndarray:
+    """The bytes (itemsize,) uint8 of the cycle record ``rec`` (a structured scalar of
+    :data:`CYCLE_DTYPE`, sharing its memory), or of a new scratch record for None (no record kept).
+    What :func:`store_control_fields` writes into. Not RT."""
+    one = new_records(1) if rec is None else np.asarray(rec).reshape(1)
+    if one.dtype != CYCLE_DTYPE:
+        raise TypeError(f"record_bytes: a record of CYCLE_DTYPE expected, got dtype {one.dtype}")
+    return one.view(np.uint8)
+
+
+def store_control_fields(rec: np.ndarray, layout: np.ndarray, y: np.ndarray, xhat: np.ndarray, r: np.ndarray,
+                         u_r: np.ndarray, u_a: np.ndarray, u: np.ndarray, status: int, sqrt_j: float,
+                         work: np.ndarray) -> None:
+    """rec[f] = value for the :data:`CONTROL_FIELDS`, into the record's bytes ``rec`` (itemsize,) uint8
+    (:func:`record_bytes`) at ``layout`` (:data:`CONTROL_LAYOUT`): y (2,), xhat (4,), r (2,), u_r, u_a,
+    u (4,) float64, ``status`` (int8 range), ``sqrt_j``; ``work`` (>= 4,) float64 scratch. Called by
+    the compiled cycles, where these were eight numpy stores by field (~10 µs in the loop). The packed
+    dtype leaves the fields unaligned, so each value goes through the aligned ``work`` and is copied
+    as bytes (no misaligned typed access). ValueError when a vector's length is not its field's or a
+    field ends past ``rec`` (compiled without bounds checks: it must not write past the record)."""
+    if layout.shape[0] != 8 or layout.shape[1] != 2 or work.shape[0] < 4:
+        raise ValueError("store_control_fields: layout (8, 2) and work (>= 4,) expected")
+    if layout[6, 1] != 1 or layout[7, 1] != 8:
+        raise ValueError("store_control_fields: solver_status (1 byte) and sqrt_j (8 bytes) expected")
+    for f in range(8):
+        if layout[f, 0] < 0 or layout[f, 0] + layout[f, 1] > rec.shape[0]:
+            raise ValueError("store_control_fields: a field ends past the record")
+    for f, v in enumerate((y, xhat, r, u_r, u_a, u)):
+        if 8 * v.shape[0] != layout[f, 1] or v.shape[0] > work.shape[0]:
+            raise ValueError("store_control_fields: a vector's length is not its field's")
+    raw = work.view(np.uint8)
+    for f, v in enumerate((y, xhat, r, u_r, u_a, u)):
+        for i in range(v.shape[0]):
+            work[i] = v[i]
+        for i in range(layout[f, 1]):
+            rec[layout[f, 0] + i] = raw[i]
+    rec[layout[6, 0]] = status & 0xFF                      # the int8's two's complement byte
+    work[0] = sqrt_j
+    for i in range(8):
+        rec[layout[7, 0] + i] = raw[i]

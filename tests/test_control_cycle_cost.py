@@ -18,9 +18,10 @@ from rtctrl.control.ha_laws import ReferenceLaw
 from rtctrl.control.mpc import MpcProblem
 from rtctrl.control.torque_limits import TorqueLimiter
 from rtctrl.errors import ControlError
-from rtctrl.record import SolverStatus, new_records
+from rtctrl.record import (CONTROL_FIELDS, CONTROL_LAYOUT, CYCLE_DTYPE, SolverStatus, new_records, record_bytes,
+                           store_control_fields)
 
-FIELDS = ("y", "xhat", "r", "u_r", "u_a", "u", "solver_status", "sqrt_j")
+FIELDS = CONTROL_FIELDS
 
 
 def _plan_case(rng: np.random.Generator, n: int, m: int, N: int, u_max: float) -> tuple[np.ndarray, ...]:
@@ -82,6 +83,53 @@ def test_anytime_without_fallback_keeps_nothing_and_compiles_nothing():
     assert not hasattr(anytime, "_keep")
     anytime.remember(1, np.ones(4), np.eye(4), np.eye(4), np.ones(12), np.ones(4), 0.5)
     assert not anytime._U.any() and anytime._j == -1
+
+
+def test_store_control_fields_is_the_stores_by_name_bitwise_compiled_and_interpreted():
+    """The compiled cycles' record store (bytes through an aligned scratch) writes exactly what the
+    eight stores by field name write, into the one record it is given (its neighbours untouched), for
+    random values, signed zeros, NaN, ±inf and every int8 status; interpreted and compiled alike."""
+    from rtctrl.jit import compiled
+
+    rng = np.random.default_rng(12)
+    work = np.zeros(4)
+    kernel = compiled(store_control_fields, record_bytes(None), CONTROL_LAYOUT, *(np.zeros(n) for n in
+                                                                                 (2, 4, 2, 4, 4, 4)), 0, 0.0, work)
+    specials = np.array([-0.0, np.nan, np.inf, -np.inf, 5e-324, -1.7976931348623157e308])
+    for case, status in enumerate((-128, -1, 0, 1, 7, 127)):
+        vals = [rng.standard_normal(n) for n in (2, 4, 2, 4, 4, 4)]
+        vals[case % 6][0] = specials[case]
+        sqrt_j = float(specials[(case + 1) % 6])
+        want = new_records(3)
+        want[:] = np.frombuffer(rng.bytes(want.nbytes), CYCLE_DTYPE)        # whatever the buffer held
+        for fn in (store_control_fields, kernel):
+            got = want.copy()
+            fn(record_bytes(got[1]), CONTROL_LAYOUT, *vals, status, sqrt_j, work)
+            ref = want.copy()
+            for name, value in zip(CONTROL_FIELDS, [*vals, status, sqrt_j]):
+                ref[1][name] = value
+            assert got.tobytes() == ref.tobytes(), (fn, status)
+
+
+def test_store_control_fields_refuses_a_misfit_before_writing():
+    """A vector of the wrong length, a layout past the record, a dtype that is not CYCLE_DTYPE: refused
+    by name, the record untouched (compiled without bounds checks, the kernel must not write past it)."""
+    from rtctrl.jit import compiled
+
+    work = np.zeros(4)
+    good = [np.ones(n) for n in (2, 4, 2, 4, 4, 4)]
+    kernel = compiled(store_control_fields, record_bytes(None), CONTROL_LAYOUT, *good, 0, 0.0, work)
+    past = CONTROL_LAYOUT.copy()
+    past[7, 0] = CYCLE_DTYPE.itemsize - 4
+    for fn in (store_control_fields, kernel):
+        rec = new_records(1)
+        for layout, vals, what in ((CONTROL_LAYOUT, [np.ones(3), *good[1:]], "length"),
+                                   (past, good, "past the record")):
+            with pytest.raises(ValueError, match=what):
+                fn(record_bytes(rec[0]), layout, *vals, 1, 1.0, work)
+            assert not rec.tobytes().strip(b"\0")
+    with pytest.raises(TypeError, match="CYCLE_DTYPE"):
+        record_bytes(np.zeros(1, [("y", "f8", (2,))])[0])
 
 
 def test_record_views_write_the_record_passed_each_cycle():

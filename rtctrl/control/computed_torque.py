@@ -17,7 +17,7 @@ import numpy as np
 
 from rtctrl.control.base import Controller
 from rtctrl.control.torque_limits import saturate, saturate_kernel
-from rtctrl.record import SolverStatus
+from rtctrl.record import CONTROL_LAYOUT, SolverStatus, record_bytes, store_control_fields
 from rtctrl.model import Robot
 from rtctrl.model.dynamics import terms_kernel
 from rtctrl.model.kinematics import as_vector4, fk_kernel, leg_kernel, normal_add, solve_sym2, tool_velocity_kernel
@@ -74,19 +74,22 @@ def computed_torque_law(mxx: float, mxy: float, myy: float, dxx: float, dxy: flo
 
 #: what :func:`ct_cycle` calls (:func:`rtctrl.jit.compiled`'s ``calls``)
 KERNELS = (fk_kernel, tool_velocity_kernel, leg_kernel, solve_sym2, normal_add, terms_kernel, computed_torque_law,
-           saturate_kernel)
+           saturate_kernel, store_control_fields)
 
 
 def ct_cycle(theta: np.ndarray, theta_dot: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.ndarray,
              dyn: np.ndarray, ref: tuple[float, ...], kp: float, kd: float, u_max: float, x: np.ndarray,
-             u: np.ndarray) -> bool:
+             u: np.ndarray, r: np.ndarray, zeros: np.ndarray, layout: np.ndarray, work: np.ndarray,
+             rec: np.ndarray) -> bool:
     """The cycle of :class:`ComputedTorqueController` as one compiled call: FK of theta (4,) rad, the
     tool velocity from theta_dot (4,) rad/s, the model terms, the law, the limit, into x (4,) and
     u (4,); the kernels the Python path calls one by one (:func:`~rtctrl.model.kinematics.fk_kernel`,
     :func:`~rtctrl.model.kinematics.tool_velocity_kernel`, :func:`~rtctrl.model.dynamics.terms_kernel`,
     :func:`computed_torque_law`, :func:`~rtctrl.control.torque_limits.saturate_kernel`), in its
-    order: the same floats. ``legs, kin, dyn``: :meth:`~rtctrl.model.robot.Robot.kernel_arrays`.
-    False (x, u untouched) where a pose is singular: the Python path then raises its detailed error."""
+    order: the same floats. ``legs, kin, dyn``: :meth:`~rtctrl.model.robot.Robot.kernel_arrays`. Then the
+    controller's fields into the record's bytes ``rec`` at ``layout`` (:func:`~rtctrl.record.store_control_fields`;
+    r (2,) = the reference position, zeros (4,) = u_a, work (4,) scratch).
+    False (x, u, rec untouched) where a pose is singular: the Python path then raises its detailed error."""
     status, px, py = fk_kernel(theta, fk_iterations, legs, kin)
     if status != 0:
         return False
@@ -102,6 +105,9 @@ def ct_cycle(theta: np.ndarray, theta_dot: np.ndarray, fk_iterations: int, legs:
     x[3] = vy
     computed_torque_law(t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8:], px, py, vx, vy, ref, kp, kd, u)
     saturate_kernel(u, u_max)
+    r[0] = ref[0]
+    r[1] = ref[1]
+    store_control_fields(rec, layout, x[:2], x, r, u, zeros, u, _NO_SOLVER, 0.0, work)
     return True
 
 
@@ -126,10 +132,13 @@ class ComputedTorqueController(Controller):
         self._x = np.zeros(4)
         self._p, self._v = self._x[:2], self._x[2:]     # views of the estimate, made once
         self._u = np.zeros(4)
-        #: the record last written and its array fields' views (y, xhat, r, u_r, u_a, u): the loop passes
-        #: one reused record, and a store into a view costs a fraction of rec[name] = ...
+        #: the record last written, its array fields' views (y, xhat, r, u_r, u_a, u) and its bytes (the
+        #: compiled cycle's; None: a scratch record): the loop passes one reused record, and a store
+        #: into a view costs a fraction of rec[name] = ...
         self._rec: Any = None
         self._fields: tuple[np.ndarray, ...] = ()
+        self._rec_bytes = record_bytes(None)
+        self._store = (np.zeros(2), np.zeros(4), CONTROL_LAYOUT, np.zeros(4))   # r, u_a, layout, work
         #: the whole cycle as one compiled call (:func:`ct_cycle`) on a compiled model, else None
         self._cycle: Any = None
         if getattr(robot, "compiled", False):
@@ -140,7 +149,8 @@ class ComputedTorqueController(Controller):
             robot.tool_velocity(robot.fk(home), np.zeros(4))     # the model's kernels first: linked as they are
             robot.terms(0.0, 0.0, 0.0, 0.0)
             self._cycle = compiled(ct_cycle, home, np.zeros(4), 3, *self._arrays, (0.0,) * 6, self.kp, self.kd,
-                                   self.u_max, np.zeros(4), np.zeros(4), calls=KERNELS)
+                                   self.u_max, np.zeros(4), np.zeros(4), np.zeros(2), np.zeros(4), CONTROL_LAYOUT,
+                                   np.zeros(4), record_bytes(None), calls=KERNELS)
 
     def reset(self, theta0: np.ndarray, t0: float) -> None:
         """Start from the drive angles theta0 (4,) rad (at rest).
@@ -156,19 +166,21 @@ class ComputedTorqueController(Controller):
         the same floats either way). RT-safe (the first cycle with a new record makes its field views)."""
         x, u = self._x, self._u
         ref = self.reference.sample_floats(k * self.Ts)
+        if rec is not self._rec:
+            self._bind(rec)
         cycle = self._cycle
-        if cycle is None or not cycle(as_vector4(fb.angle, "fk: drive angles theta"),
-                                      as_vector4(fb.velocity, "tool_velocity: drive rates theta_dot"), 3,
-                                      *self._arrays, ref, self.kp, self.kd, self.u_max, x, u):
-            robot = self.robot
-            robot.fk_into(fb.angle, self._p)
-            robot.tool_velocity_into(self._p, fb.velocity, self._v)
-            px, py, vx, vy = x.tolist()
-            computed_torque_into(robot, px, py, vx, vy, ref, self.kp, self.kd, u)
-            saturate(u, self.u_max)
+        if cycle is not None and cycle(as_vector4(fb.angle, "fk: drive angles theta"),
+                                       as_vector4(fb.velocity, "tool_velocity: drive rates theta_dot"), 3,
+                                       *self._arrays, ref, self.kp, self.kd, self.u_max, x, u, *self._store,
+                                       self._rec_bytes):
+            return u                                      # the kernel stored the record's fields
+        robot = self.robot
+        robot.fk_into(fb.angle, self._p)
+        robot.tool_velocity_into(self._p, fb.velocity, self._v)
+        px, py, vx, vy = x.tolist()
+        computed_torque_into(robot, px, py, vx, vy, ref, self.kp, self.kd, u)
+        saturate(u, self.u_max)
         if rec is not None:
-            if rec is not self._rec:
-                self._rec, self._fields = rec, (rec["y"], rec["xhat"], rec["r"], rec["u_r"], rec["u_a"], rec["u"])
             y, xhat, r, u_r, u_a, u_rec = self._fields
             y[:] = self._p
             xhat[:] = x
@@ -179,3 +191,10 @@ class ComputedTorqueController(Controller):
             rec["solver_status"] = _NO_SOLVER
             rec["sqrt_j"] = 0.0
         return u
+
+    def _bind(self, rec: Any) -> None:
+        """The views and the bytes of the cycle record ``rec`` (None: a scratch record). Not RT: once
+        per record object (the loop passes one)."""
+        self._rec, self._rec_bytes = rec, record_bytes(rec)
+        if rec is not None:
+            self._fields = (rec["y"], rec["xhat"], rec["r"], rec["u_r"], rec["u_a"], rec["u"])

@@ -38,7 +38,7 @@ from rtctrl.control.mpc import MpcProblem
 from rtctrl.control.torque_limits import TorqueLimiter, saturate
 from rtctrl.errors import ControlError
 from rtctrl.model.kinematics import as_vector4
-from rtctrl.record import SolverStatus
+from rtctrl.record import CONTROL_FIELDS, CONTROL_LAYOUT, SolverStatus, record_bytes
 
 C_POS = np.hstack([np.eye(2), np.zeros((2, 2))])   # y = C x: the tool position
 _OPTIMAL = int(SolverStatus.OPTIMAL)
@@ -81,6 +81,7 @@ class EstimatingController(Controller):
         self._x0 = np.zeros(n)
         self._rec: Any = None               # the record the views below write into
         self._views: tuple[np.ndarray, ...] = ()
+        self._rec_bytes = record_bytes(None)  # its bytes (a compiled cycle's store; None: a scratch record)
 
     def reset(self, theta0: np.ndarray, t0: float) -> None:
         """Estimate at rest at FK(theta0); clears the law's state. Not RT."""
@@ -137,11 +138,14 @@ class EstimatingController(Controller):
 
     def _bind(self, rec: Any) -> None:
         """Views of the fields update() writes in the cycle record ``rec`` (a structured scalar of
-        :data:`~rtctrl.record.CYCLE_DTYPE`). The loop passes the same record every cycle, so this runs
-        once (about what the eight stores by name cost); a store into a view costs a third of one by name."""
-        fields = np.asarray(rec)                               # 0-d, sharing the record's memory
+        :data:`~rtctrl.record.CYCLE_DTYPE`, or None: no record), and its bytes. The loop passes the same
+        record every cycle, so this runs once (about what the eight stores by name cost); a store into
+        a view costs a third of one by name."""
         self._rec = rec
-        self._views = tuple(fields[f] for f in ("y", "xhat", "r", "u_r", "u_a", "u", "solver_status", "sqrt_j"))
+        self._rec_bytes = record_bytes(rec)
+        if rec is not None:
+            fields = np.asarray(rec)                           # 0-d, sharing the record's memory
+            self._views = tuple(fields[f] for f in CONTROL_FIELDS)
 
     def elapse(self, periods: int) -> None:
         """Predict the estimate through ``periods`` skipped periods with the held command u_k
@@ -294,12 +298,13 @@ class MpcController(EstimatingController):
             self._head = (3, *robot.kernel_arrays(), *estimator.kernel_arrays()[:8], self.Ts, self.A, self.B)
             wy, qy, qd, qu, kx, kr, wk, huu = ric.kernel_arrays()
             self._tail = (wy, qy, qd, qu, kx, kr, wk, problem.U, huu, self.u_max, fallback is not None,
-                          *self.anytime.keep_arrays(), self._y, self.u, self.u_r, *estimator.kernel_arrays()[8:])
+                          *self.anytime.keep_arrays(), self._y, self.u, self.u_r, *estimator.kernel_arrays()[8:],
+                          self.u_a, CONTROL_LAYOUT, _OPTIMAL, np.zeros(4))
             home = robot.home_angles()
             x0 = np.concatenate([robot.fk(home), np.zeros(2)])   # compiles (or loads) the model's kernels
             robot.sdc_discrete_into(x0, self.Ts, np.zeros((4, 4)), np.zeros((4, 4)))  # first: linked as they are
             own = tuple(a.copy(order="K") if isinstance(a, np.ndarray) else a
-                        for a in (*self._head, self.R, *self._tail))
+                        for a in (*self._head, self.R, *self._tail, self._rec_bytes))
             self._cycle = compiled_cycle((home, *own))   # warmed on copies (same layouts): the state untouched
 
     def update(self, k: int, fb: Any, rec: Any) -> np.ndarray:
@@ -313,7 +318,10 @@ class MpcController(EstimatingController):
         if not self._fits:
             return super().update(k, fb, rec)
         self._window(k)
-        code, J = self._cycle(as_vector4(fb.angle, "fk: drive angles theta"), *self._head, self.R, *self._tail)
+        if rec is not self._rec:
+            self._bind(rec)
+        code, J = self._cycle(as_vector4(fb.angle, "fk: drive angles theta"), *self._head, self.R, *self._tail,
+                              self._rec_bytes)
         if code == FK_FAILED or code == MODEL_FAILED:   # the pieces redo the cycle (idempotent up to
             return super().update(k, fb, rec)           # where it stopped) and raise the detailed error
         self._fits = None
@@ -325,10 +333,10 @@ class MpcController(EstimatingController):
             return self._finish(rec, self._y, x)
         if anytime.fallback is not None:
             anytime.kept(self.periods)
-        self.status = _OPTIMAL
+        self.status = _OPTIMAL                 # the kernel stored the record's fields
         self.sqrt_j = self.problem.sqrt_j = math.sqrt(J)
         anytime.took(self.now() - t0)
-        return self._record(rec, self._y, x)
+        return self.u
 
     def _reset_law(self) -> None:
         self.anytime.reset()

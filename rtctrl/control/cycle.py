@@ -29,6 +29,7 @@ from rtctrl.control.riccati import riccati_robot, riccati_steps, work_size
 from rtctrl.model.discretisation import mul_pair, sdc_blocks, sdc_zoh_into
 from rtctrl.model.dynamics import terms_kernel
 from rtctrl.model.kinematics import fk_kernel, normal_add, solve_sym2
+from rtctrl.record import store_control_fields
 
 #: :func:`mpc_cycle`'s codes: the whole cycle done; FK failed (singular pose: nothing done); the
 #: model terms failed (y, x̂_{k|k} done); solved, but the plan is not finite or its first move
@@ -69,7 +70,7 @@ def keep_plan(U: np.ndarray, first: np.ndarray, u_max: float, A: np.ndarray, B: 
 
 #: what :func:`mpc_cycle` calls (:func:`rtctrl.jit.compiled`'s ``calls``)
 KERNELS = (fk_kernel, solve_sym2, normal_add, correct_kernel, terms_kernel, sdc_zoh_into, sdc_blocks, mul_pair,
-           riccati_robot, riccati_steps, work_size, keep_plan, predict_kernel)
+           riccati_robot, riccati_steps, work_size, keep_plan, predict_kernel, store_control_fields)
 
 
 def mpc_cycle(theta: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.ndarray, dyn: np.ndarray,
@@ -78,7 +79,8 @@ def mpc_cycle(theta: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.n
               R: np.ndarray, Wy: np.ndarray, qy: np.ndarray, qd: np.ndarray, qu: np.ndarray, Kx: np.ndarray,
               Kr: np.ndarray, wk: np.ndarray, U: np.ndarray, Huu0: np.ndarray, u_max: float, keep: bool,
               U_keep: np.ndarray, A_keep: np.ndarray, B_keep: np.ndarray, x_keep: np.ndarray,
-              y: np.ndarray, u: np.ndarray, u_r: np.ndarray, t: np.ndarray, w: np.ndarray) -> tuple[int, float]:
+              y: np.ndarray, u: np.ndarray, u_r: np.ndarray, t: np.ndarray, w: np.ndarray, u_a: np.ndarray,
+              layout: np.ndarray, solver_status: int, work: np.ndarray, rec: np.ndarray) -> tuple[int, float]:
     """One cycle of the MPC kinds into the given arrays; returns (code, J*) (J* = 0 before the solve).
 
     theta (4,) drive angles; ``legs, kin, dyn`` the model's kernel constants
@@ -87,7 +89,10 @@ def mpc_cycle(theta: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.n
     R (N+1, p) = r_k..r_{k+N}; Wy .. Huu0 the Riccati problem's (:func:`~rtctrl.control.riccati.riccati_robot`:
     the robot's sizes);
     ``keep``: keep the applied plan into U_keep .. x_keep (the anytime fallback's); y (p,),
-    u, u_r (m,) out; t, w (n,) the estimator's work arrays. Compiled by :func:`compiled_cycle`.
+    u, u_r (m,) out; t, w (n,) the estimator's work arrays; the whole cycle done, it stores the
+    controller's fields (u_a (m,) the attenuation part, ``solver_status``, sqrt(J*)) into
+    the record's bytes ``rec`` at ``layout`` through ``work`` (:func:`~rtctrl.record.store_control_fields`).
+    Compiled by :func:`compiled_cycle`.
     """
     status, px, py = fk_kernel(theta, fk_iterations, legs, kin)
     if status != 0:
@@ -113,6 +118,7 @@ def mpc_cycle(theta: np.ndarray, fk_iterations: int, legs: np.ndarray, kin: np.n
     if keep:
         keep_plan(U, u, u_max, A, B, x_filt, U_keep, A_keep, B_keep, x_keep)
     predict_kernel(A, B, H, u, u_r, nu, x_pred, x_nom, t, w, deviation)
+    store_control_fields(rec, layout, y, x_filt, R[0], u_r, u_a, u, solver_status, math.sqrt(J), work)
     return DONE, J
 
 
