@@ -134,6 +134,8 @@ def record_bytes(rec: np.void | np.ndarray | None) -> np.ndarray:
     one = new_records(1) if rec is None else np.asarray(rec).reshape(1)
     if one.dtype != CYCLE_DTYPE:
         raise TypeError(f"record_bytes: a record of CYCLE_DTYPE expected, got dtype {one.dtype}")
+    if not one.flags.writeable:
+        raise ValueError("record_bytes: the cycle record is read-only")
     return one.view(np.uint8)
 
 
@@ -142,17 +144,20 @@ def store_control_fields(rec: np.ndarray, layout: np.ndarray, y: np.ndarray, xha
                          work: np.ndarray) -> None:
     """rec[f] = value for the :data:`CONTROL_FIELDS`, into the record's bytes ``rec`` (itemsize,) uint8
     (:func:`record_bytes`) at ``layout`` (:data:`CONTROL_LAYOUT`): y (2,), xhat (4,), r (2,), u_r, u_a,
-    u (4,) float64, ``status`` (int8 range), ``sqrt_j``; ``work`` (>= 4,) float64 scratch. Called by
+    u (4,) float64, ``status`` (-128..127), ``sqrt_j``; ``work`` (>= 4,) float64 scratch. Called by
     the compiled cycles, where these were eight numpy stores by field (~10 µs in the loop). The packed
     dtype leaves the fields unaligned, so each value goes through the aligned ``work`` and is copied
-    as bytes (no misaligned typed access). ValueError when a vector's length is not its field's or a
-    field ends past ``rec`` (compiled without bounds checks: it must not write past the record)."""
+    as bytes (no misaligned typed access). ValueError, before any write, when a vector's length is not
+    its field's, a field ends past ``rec`` (compiled without bounds checks: it must not write past the
+    record) or ``status`` is out of int8's range (as the store by name refuses it)."""
     if layout.shape[0] != 8 or layout.shape[1] != 2 or work.shape[0] < 4:
         raise ValueError("store_control_fields: layout (8, 2) and work (>= 4,) expected")
     if layout[6, 1] != 1 or layout[7, 1] != 8:
         raise ValueError("store_control_fields: solver_status (1 byte) and sqrt_j (8 bytes) expected")
+    if not -128 <= status <= 127:
+        raise ValueError("store_control_fields: status out of int8's range")
     for f in range(8):
-        if layout[f, 0] < 0 or layout[f, 0] + layout[f, 1] > rec.shape[0]:
+        if layout[f, 0] < 0 or layout[f, 1] < 0 or layout[f, 1] > rec.shape[0] - layout[f, 0]:
             raise ValueError("store_control_fields: a field ends past the record")
     for f, v in enumerate((y, xhat, r, u_r, u_a, u)):
         if 8 * v.shape[0] != layout[f, 1] or v.shape[0] > work.shape[0]:

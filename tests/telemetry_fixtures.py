@@ -29,16 +29,17 @@ _PORT_BASE = 20000
 _ports_given = itertools.count()
 
 
-def _port_block() -> range:
-    """This process's own block: one per pytest-xdist worker ("gw3" -> block 4), block 0 otherwise."""
+def _port_block() -> range | None:
+    """This process's own block: one per pytest-xdist worker ("gw3" -> block 4), block 0 otherwise;
+    None where it would reach into the ephemeral range (a host whose range starts low)."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     index = int(worker[2:]) + 1 if worker.startswith("gw") and worker[2:].isdigit() else 0
     start = _PORT_BASE + index * _PORT_BLOCK
-    ephemeral_low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
-    if start + _PORT_BLOCK > ephemeral_low:
-        raise RuntimeError(f"test port block {start}..{start + _PORT_BLOCK} reaches the ephemeral range "
-                           f"(from {ephemeral_low}): too many xdist workers")
-    return range(start, start + _PORT_BLOCK)
+    try:
+        ephemeral_low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    return range(start, start + _PORT_BLOCK) if start + _PORT_BLOCK <= ephemeral_low else None
 
 
 def free_port() -> int:
@@ -49,8 +50,12 @@ def free_port() -> int:
     test's zenoh connection or pick may take it (CI: "Address already in use"). So each pytest-xdist
     worker walks its own block below that range, starting at an offset from its pid (two runs side by
     side rarely meet), and skips a port that does not bind without SO_REUSEADDR (listened on, or still
-    in TIME_WAIT)."""
+    in TIME_WAIT). Where no block fits below the range, the kernel's pick (``bind(0)``), as before."""
     block = _port_block()
+    if block is None:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return int(s.getsockname()[1])
     for _ in range(len(block)):
         port = block[(os.getpid() + next(_ports_given)) % len(block)]
         with socket.socket() as s:

@@ -123,13 +123,21 @@ def test_store_control_fields_refuses_a_misfit_before_writing():
     past[7, 0] = CYCLE_DTYPE.itemsize - 4
     for fn in (store_control_fields, kernel):
         rec = new_records(1)
-        for layout, vals, what in ((CONTROL_LAYOUT, [np.ones(3), *good[1:]], "length"),
-                                   (past, good, "past the record")):
+        for layout, vals, status, scratch, what in (
+                (CONTROL_LAYOUT, [*good[:5], np.ones(5)], 1, work, "length"),       # the last vector: checked first
+                (past, good, 1, work, "past the record"),
+                (CONTROL_LAYOUT, good, 128, work, "status out of int8's range"),
+                (CONTROL_LAYOUT, good, -129, work, "status out of int8's range"),
+                (CONTROL_LAYOUT, good, 1, np.zeros(3), r"work \(>= 4,\)")):
             with pytest.raises(ValueError, match=what):
-                fn(record_bytes(rec[0]), layout, *vals, 1, 1.0, work)
+                fn(record_bytes(rec[0]), layout, *vals, status, 1.0, scratch)
             assert not rec.tobytes().strip(b"\0")
     with pytest.raises(TypeError, match="CYCLE_DTYPE"):
         record_bytes(np.zeros(1, [("y", "f8", (2,))])[0])
+    frozen = new_records(1)
+    frozen.flags.writeable = False
+    with pytest.raises(ValueError, match="read-only"):
+        record_bytes(frozen[0])
 
 
 def test_record_views_write_the_record_passed_each_cycle():

@@ -226,8 +226,8 @@ def test_the_compiled_computed_torque_cycle_gives_the_pieces_floats_bitwise():
     limited = np.abs(a["u"]).max(axis=1) >= 0.03 * (1 - 1e-12)
     assert 0 < limited.sum() < len(a)                 # the limit acted in some cycles, not all: a real comparison
     for name in ("y", "xhat", "r", "u_r", "u_a", "u", "solver_status", "sqrt_j"):
-        assert a[name].tolist() == b[name].tolist(), name
-    assert xa.tolist() == xb.tolist()
+        assert a[name].tobytes() == b[name].tobytes(), name          # bytes: -0.0 and NaN told apart
+    assert xa.tobytes() == xb.tobytes()
 
 
 def test_the_compiled_computed_torque_cycle_raises_the_detailed_error_of_a_singular_pose():

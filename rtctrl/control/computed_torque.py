@@ -17,7 +17,7 @@ import numpy as np
 
 from rtctrl.control.base import Controller
 from rtctrl.control.torque_limits import saturate, saturate_kernel
-from rtctrl.record import CONTROL_LAYOUT, SolverStatus, record_bytes, store_control_fields
+from rtctrl.record import CONTROL_FIELDS, CONTROL_LAYOUT, SolverStatus, record_bytes, store_control_fields
 from rtctrl.model import Robot
 from rtctrl.model.dynamics import terms_kernel
 from rtctrl.model.kinematics import as_vector4, fk_kernel, leg_kernel, normal_add, solve_sym2, tool_velocity_kernel
@@ -193,8 +193,11 @@ class ComputedTorqueController(Controller):
         return u
 
     def _bind(self, rec: Any) -> None:
-        """The views and the bytes of the cycle record ``rec`` (None: a scratch record). Not RT: once
-        per record object (the loop passes one)."""
-        self._rec, self._rec_bytes = rec, record_bytes(rec)
+        """The field views of the cycle record ``rec``, and its bytes for the compiled cycle
+        (:func:`~rtctrl.record.record_bytes`; None: a scratch record). Not RT: once per record object
+        (the loop passes one)."""
+        self._rec = rec
+        if self._cycle is not None:
+            self._rec_bytes = record_bytes(rec)
         if rec is not None:
-            self._fields = (rec["y"], rec["xhat"], rec["r"], rec["u_r"], rec["u_a"], rec["u"])
+            self._fields = tuple(rec[name] for name in CONTROL_FIELDS[:6])

@@ -81,7 +81,6 @@ class EstimatingController(Controller):
         self._x0 = np.zeros(n)
         self._rec: Any = None               # the record the views below write into
         self._views: tuple[np.ndarray, ...] = ()
-        self._rec_bytes = record_bytes(None)  # its bytes (a compiled cycle's store; None: a scratch record)
 
     def reset(self, theta0: np.ndarray, t0: float) -> None:
         """Estimate at rest at FK(theta0); clears the law's state. Not RT."""
@@ -138,11 +137,10 @@ class EstimatingController(Controller):
 
     def _bind(self, rec: Any) -> None:
         """Views of the fields update() writes in the cycle record ``rec`` (a structured scalar of
-        :data:`~rtctrl.record.CYCLE_DTYPE`, or None: no record), and its bytes. The loop passes the same
-        record every cycle, so this runs once (about what the eight stores by name cost); a store into
-        a view costs a third of one by name."""
+        :data:`~rtctrl.record.CYCLE_DTYPE`; None: no record). The loop passes the same record every
+        cycle, so this runs once (about what the eight stores by name cost); a store into a view costs
+        a third of one by name. Not RT."""
         self._rec = rec
-        self._rec_bytes = record_bytes(rec)
         if rec is not None:
             fields = np.asarray(rec)                           # 0-d, sharing the record's memory
             self._views = tuple(fields[f] for f in CONTROL_FIELDS)
@@ -292,6 +290,7 @@ class MpcController(EstimatingController):
         self._fits: bool | None = None          # the cycle's anytime decision, when update() made it
         self._y = np.zeros(C_POS.shape[0])
         self._cycle = None
+        self._rec_bytes = record_bytes(None)    # the record's bytes, which the compiled cycle stores into
         ric = problem.riccati
         if (ric is not None and limiter.limits == "first_move" and limiter.u_max == self.u_max
                 and ric.robot_sized and getattr(robot, "compiled", False)):
@@ -337,6 +336,13 @@ class MpcController(EstimatingController):
         self.sqrt_j = self.problem.sqrt_j = math.sqrt(J)
         anytime.took(self.now() - t0)
         return self.u
+
+    def _bind(self, rec: Any) -> None:
+        """The field views, and the record's bytes for the compiled cycle (:func:`~rtctrl.record.record_bytes`:
+        a record of :data:`~rtctrl.record.CYCLE_DTYPE`, writable; None: a scratch record). Not RT."""
+        super()._bind(rec)
+        if self._cycle is not None:
+            self._rec_bytes = record_bytes(rec)
 
     def _reset_law(self) -> None:
         self.anytime.reset()

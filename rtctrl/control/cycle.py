@@ -31,9 +31,10 @@ from rtctrl.model.dynamics import terms_kernel
 from rtctrl.model.kinematics import fk_kernel, normal_add, solve_sym2
 from rtctrl.record import store_control_fields
 
-#: :func:`mpc_cycle`'s codes: the whole cycle done; FK failed (singular pose: nothing done); the
-#: model terms failed (y, x̂_{k|k} done); solved, but the plan is not finite or its first move
-#: leaves the box (y, x̂_{k|k}, A, B, the plan and H_uu of step 0 done; no move, keep, predict)
+#: :func:`mpc_cycle`'s codes: the whole cycle done (the record's fields stored: only here); FK failed
+#: (singular pose: nothing done); the model terms failed (y, x̂_{k|k} done); solved, but the plan is not
+#: finite or its first move leaves the box (y, x̂_{k|k}, A, B, the plan and H_uu of step 0 done; no
+#: move, keep, predict)
 DONE, FK_FAILED, MODEL_FAILED, SOLVED = 0, 1, 2, 3
 
 
