@@ -2,7 +2,7 @@
 
 ``open_drives(settings, wiring)`` returns an UNCONFIGURED
 :class:`drivers.base.DriveSet` of ``settings.backend``; backends are imported
-only when chosen (:mod:`drivers.registry`). The composition root
+only when chosen (:func:`backend_class`, names in :mod:`drivers.registry`). The composition root
 (:mod:`rtctrl.assembly`) builds the wiring (period, torque limit, plant
 factory, emulated peers)::
 
@@ -13,13 +13,26 @@ factory, emulated peers)::
 """
 from __future__ import annotations
 
+import importlib
 from typing import TYPE_CHECKING
 
 from drivers.base import DriveSet, DriveState, DriveWiring, Feedback
-from drivers.registry import BACKENDS, backend_class
+from drivers.registry import BACKENDS
+from rtctrl.errors import ConfigError
 
 if TYPE_CHECKING:
     from drivers.settings import DrivesConfig
+
+
+def backend_class(name: str) -> type[DriveSet]:
+    """Import and return the DriveSet class registered as ``name``; :class:`ConfigError`
+    (key ``drives.backend``) for an unknown name. Not RT (imports)."""
+    try:
+        target = BACKENDS[name]
+    except KeyError:
+        raise ConfigError("drives.backend", f"unknown backend {name!r} (known: {', '.join(BACKENDS)})") from None
+    module, _, cls = target.partition(":")
+    return getattr(importlib.import_module(module), cls)
 
 
 def open_drives(settings: DrivesConfig, wiring: DriveWiring) -> DriveSet:
