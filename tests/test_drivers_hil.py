@@ -134,4 +134,4 @@ def test_the_compiled_cycles_over_can_give_the_pieces_floats_bitwise():
         P_fused, _, U_fused = _run(cfg, fused)
         P_pieces, _, U_pieces = _run(cfg, pieces)
         assert np.abs(U_fused).max() > 1e-3                  # the drives were really driven
-        assert U_fused.tolist() == U_pieces.tolist() and P_fused.tolist() == P_pieces.tolist()
+        assert U_fused.tobytes() == U_pieces.tobytes() and P_fused.tobytes() == P_pieces.tobytes()  # bytes: -0.0, NaN
