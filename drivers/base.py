@@ -12,7 +12,7 @@ Lifecycle (``DriveState``)::
 * ``read()`` is allowed in INACTIVE (feedback only), ACTIVE and FAULT;
 * ``write()`` only in ACTIVE (else :class:`DriveStateError`);
 * ``quick_stop()`` in any state: zero torque, drives quick-stopped; the set
-  ends in FAULT if it was faulted, else INACTIVE;
+  ends in FAULT if it was faulted or the stop itself failed, else INACTIVE;
 * a fault the backend detects in ``read()`` (drive fault, EMCY, heartbeat
   loss, TPDO timeout, implausible encoder step) marks ``Feedback.fault``,
   appends an event and moves the set to FAULT in that same read.
@@ -212,12 +212,19 @@ class DriveSet(ABC):
         Takes effect with the next frames on the bus (CAN: quick-stop
         controlword + zero torque are sent at once and latched at the next SYNC).
         Ends in FAULT if the set was faulted, else INACTIVE; a no-op when
-        UNCONFIGURED or SHUTDOWN.
+        UNCONFIGURED or SHUTDOWN. Where the backend's stop fails (e.g. the bus refuses
+        a frame) the drives' state is unknown: the set enters FAULT (an ``EV_FAULT``
+        event; no write until ``fault_reset()`` and ``activate()``) and the error propagates.
         """
         if self._state in (DriveState.UNCONFIGURED, DriveState.SHUTDOWN):
             return
         self._u[:] = 0.0
-        self._quick_stop()
+        try:
+            self._quick_stop()
+        except Exception as exc:
+            self._event(EV_FAULT, f"quick stop failed ({type(exc).__name__}: {exc}): the drives' state is unknown")
+            self._enter_fault()
+            raise
         self.events.append((self._clock(), EV_QUICK_STOP, "quick stop on all drives"))
         if self._state != DriveState.FAULT:
             self._set_state(DriveState.INACTIVE)

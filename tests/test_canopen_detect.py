@@ -31,9 +31,13 @@ RATED = 0.25
 OE = STATUSWORD[S402.OPERATION_ENABLED]
 
 
+def _frame(cob_id, data):
+    """A CANopen frame (11-bit identifier; python-can's default is a 29-bit one)."""
+    return can.Message(arbitration_id=cob_id, data=data, is_extended_id=False)
+
+
 def _tpdo(node, sw, counts, torque=0):
-    return can.Message(arbitration_id=0x180 + node, data=struct.pack("<Hih", sw, counts, torque),
-                       is_extended_id=False)
+    return _frame(0x180 + node, struct.pack("<Hih", sw, counts, torque))
 
 
 def _decoder(clock=lambda: 0.0):
@@ -95,10 +99,10 @@ def test_decoder_scales_tpdo_and_differences_velocity():
 def test_decoder_collects_heartbeat_and_emcy_in_arrival_order():
     now = [5.0]
     fb, dec = _decoder(lambda: now[0])
-    s = _cycle(dec, [can.Message(arbitration_id=0x083, data=struct.pack("<HB5x", 0x2310, 3)),
-                     can.Message(arbitration_id=0x701, data=[5]),
-                     can.Message(arbitration_id=0x123, data=[1, 2]),          # not ours: ignored
-                     can.Message(arbitration_id=0x083, data=bytes(8))])
+    s = _cycle(dec, [_frame(0x083, struct.pack("<HB5x", 0x2310, 3)),
+                     _frame(0x701, [5]),
+                     _frame(0x123, [1, 2]),          # not ours: ignored
+                     _frame(0x083, bytes(8))])
     assert s.notices == [(1, 2, 0x2310, 3), (0, 0, 5, 0), (1, 2, 0, 0)]
     assert s.hb_seen == [5.0, 0.0, 0.0, 0.0]
     assert _cycle(dec, []).notices == []
@@ -169,10 +173,10 @@ def test_missing_tpdo_first_miss_then_timeout():
 def test_frame_notices_in_order_and_a_drive_faults_once():
     fb, dec = _decoder()
     _healthy(dec)
-    s = _cycle(dec, [can.Message(arbitration_id=0x701, data=[4]),                   # NMT stopped
-                     can.Message(arbitration_id=0x081, data=struct.pack("<HB5x", 0x2310, 3)),
-                     can.Message(arbitration_id=0x702, data=[5]),
-                     can.Message(arbitration_id=0x083, data=bytes(8)),                # EMCY error reset
+    s = _cycle(dec, [_frame(0x701, [4]),                   # NMT stopped
+                     _frame(0x081, struct.pack("<HB5x", 0x2310, 3)),
+                     _frame(0x702, [5]),
+                     _frame(0x083, bytes(8)),                # EMCY error reset
                      _tpdo(1, STATUSWORD[S402.FAULT], 1000), _tpdo(2, OE, 2000), _tpdo(3, OE, 3000),
                      _tpdo(4, OE, 4000)])
     found = detect(s, np.array([False, False, False, True]), 0.0, True, LIMITS)

@@ -45,7 +45,7 @@ class Clock:
 
 
 class Rig:
-    def __init__(self, **drives):
+    def __init__(self, bus=None, **drives):
         cfg = config.default()
         self.channel = f"m-{uuid.uuid4().hex}"
         self.dcfg = dataclasses.replace(cfg.drives, backend="canopen402", channel=self.channel, **drives)
@@ -59,8 +59,9 @@ class Rig:
                                      rated_torque=self.dcfg.rated_torque, counts_per_rev=self.dcfg.counts_per_rev,
                                      heartbeat=self.dcfg.heartbeat_producer, faults=self.faults, clock=self.clock)
         self.emu.start()
+        self.bus = bus(self.channel) if bus is not None else None   # a bus of the test's (not closed by the set)
         self.drives = CiA402DriveSet(self.dcfg, period=TS, torque_limit=self.cfg.robot.u_max, peer=self.emu,
-                                     owned=(self.emu,), clock=self.clock)
+                                     owned=(self.emu,), clock=self.clock, bus=self.bus)
 
     def up(self, activate=True):
         self.drives.configure()
@@ -85,6 +86,8 @@ class Rig:
     def close(self):
         self.drives.shutdown()
         self.listener.shutdown()
+        if self.bus is not None:
+            self.bus.shutdown()
 
 
 @pytest.fixture
@@ -413,6 +416,117 @@ def test_nmt_state_change_is_reported_as_heartbeat_fault(rig):
             break
     assert r.drives.feedback.fault.tolist() == [True, False, False, False]
     assert "heartbeat_lost" in _event_codes(r.drives)
+
+
+class RefusingBus:
+    """A real virtual bus whose ``send`` raises ``CanOperationError`` (a full transmit buffer) for the
+    frames ``refuse(msg)`` picks while ``refuse`` is set."""
+
+    def __init__(self, channel):
+        self.inner = can.Bus(interface="virtual", channel=channel)
+        self.refuse = None
+
+    def send(self, msg, timeout=None):
+        if self.refuse is not None and self.refuse(msg):
+            raise can.CanOperationError(f"transmit buffer full (frame 0x{msg.arbitration_id:03X})")
+        self.inner.send(msg, timeout)
+
+    def recv(self, timeout=None):
+        return self.inner.recv(timeout)
+
+    def shutdown(self):
+        self.inner.shutdown()
+
+    def __getattr__(self, name):                # the rest of the bus API (canopen's network reads channel_info)
+        return getattr(self.inner, name)
+
+
+def _tpdo_of(r, i):
+    """A TPDO1 payload as drive ``i`` would send it now (OPERATION ENABLED, its encoder count)."""
+    count = round(r.plant.encoder_angles()[i] * r.dcfg.counts_per_rev / (2 * math.pi))
+    return struct.pack("<Hih", STATUSWORD[S402.OPERATION_ENABLED], count, 0)
+
+
+@pytest.mark.parametrize("foreign", ["extended", "error", "remote"])
+def test_frames_that_are_not_canopen_data_frames_are_no_drive_sample(rig, foreign):
+    """A 29-bit frame, an error frame or a remote request with a drive's TPDO1 identifier is not its
+    TPDO: the silent drive times out after tpdo_timeout_cycles as without them."""
+    r = rig(tpdo_timeout_cycles=3).up()
+    r.cycle([0.0] * 4)
+    r.faults.silence(1, None)
+    stale = []
+    for _ in range(4):                                       # the first read still has node 1's TPDO
+        frame = {"extended": can.Message(arbitration_id=0x181, data=_tpdo_of(r, 0), is_extended_id=True),
+                 "error": can.Message(arbitration_id=0x181, data=_tpdo_of(r, 0), is_error_frame=True),
+                 "remote": can.Message(arbitration_id=0x181, is_remote_frame=True, dlc=8, is_extended_id=False)}
+        r.listener.send(frame[foreign])
+        stale.append(int(r.cycle([0.0] * 4).stale[0]))
+    assert stale == [0, 1, 2, 3] and r.drives.state == DriveState.FAULT
+    assert r.drives.feedback.fault.tolist() == [True, False, False, False]
+    assert "timeout" in _event_codes(r.drives)
+
+
+def test_frames_of_a_wrong_length_are_no_sample_and_raise_nothing(rig):
+    """A TPDO1 of 4 bytes is no sample (the drive is missing, the event names the length); an EMCY too
+    short for its error code faults the drive (it may report an error); an empty heartbeat counts
+    for nothing. read() raises for none of them."""
+    r = rig().up()
+    r.cycle([0.0] * 4)
+    r.faults.silence(1, 1)                                  # node 1's own TPDO of the next SYNC missing
+    r.cycle([0.0] * 4)
+    r.listener.send(can.Message(arbitration_id=0x181, data=_tpdo_of(r, 0)[:4], is_extended_id=False))
+    r.listener.send(can.Message(arbitration_id=0x703, data=b"", is_extended_id=False))
+    fb = r.cycle([0.0] * 4)
+    assert fb.stale.tolist() == [1, 0, 0, 0] and r.drives.state == DriveState.ACTIVE
+    assert any(code == "tpdo_missed" and "4 bytes" in text for _t, code, text in r.drives.events)
+    r.listener.send(can.Message(arbitration_id=0x082, data=b"\x10\x23", is_extended_id=False))
+    fb = r.cycle([0.0] * 4)
+    assert r.drives.state == DriveState.FAULT and fb.fault.tolist() == [False, True, False, False]
+    assert any(code == "emcy" and "2 bytes" in text for _t, code, text in r.drives.events)
+
+
+def test_bus_off_faults_every_drive_and_other_bus_errors_are_information(rig):
+    """SocketCAN's error frames: a controller error class is an information event when it changes (not
+    per frame), bus-off faults every drive in the read that sees it."""
+    r = rig().up()
+    r.cycle([0.0] * 4)
+    for _ in range(3):                                       # BUSERROR | CRTL, TX error passive: noted once
+        r.listener.send(can.Message(arbitration_id=0x084, data=bytes([0, 0x20, 0, 0, 0, 0, 0, 0]),
+                                    is_error_frame=True))
+        r.cycle([0.0] * 4)
+    infos = [text for _t, code, text in r.drives.events if code == "info" and "error frame" in text]
+    assert infos == ["CAN error frame class 0x084 (controller 0x20)"] and r.drives.state == DriveState.ACTIVE
+    r.listener.send(can.Message(arbitration_id=0x044, data=bytes(8), is_error_frame=True))   # CRTL | BUSOFF
+    fb = r.cycle([0.0] * 4)
+    assert r.drives.state == DriveState.FAULT and fb.fault.all()
+    assert [text for _t, code, text in r.drives.events if code == "fault"] == [
+        "CAN bus off (error frame class 0x044): no frame reaches the drives"]
+
+
+def test_a_quick_stop_sends_every_frame_it_can_and_a_failed_one_faults_the_set(rig):
+    """One drive's RPDO refused by the bus: the others still get the quick stop and the SYNC latches it;
+    quick_stop raises, the set is FAULT (no write until fault_reset and activate); the next read's
+    frames carry the refused drive's stop."""
+    r = rig(bus=RefusingBus).up()
+    r.cycle([0.2] * 4)
+    r.clock.t += TS
+    r.drives.read()                                          # between read and write, as the supervisor trips
+    r.frames()
+    r.bus.refuse = lambda msg: msg.arbitration_id == 0x202
+    with pytest.raises(can.CanOperationError):
+        r.drives.quick_stop()
+    r.bus.refuse = None
+    sent = r.frames()[:4]                                    # (then the drives' answers to the SYNC)
+    assert [m.arbitration_id for m in sent] == [0x201, 0x203, 0x204, 0x080]
+    assert all(struct.unpack(RPDO, bytes(m.data))[:2] == (0x0002, 0) for m in sent[:3])
+    assert r.drives.state == DriveState.FAULT
+    assert any(code == "fault" and "quick stop failed" in text for _t, code, text in r.drives.events)
+    with pytest.raises(DriveStateError):
+        r.drives.write(np.full(4, 0.2))
+    for _ in range(3):
+        r.cycle()
+    assert all(r.emu.node(n).state in (S402.QUICK_STOP_ACTIVE, S402.SWITCH_ON_DISABLED) for n in r.dcfg.node_ids)
+    assert not r.plant.applied_torque.any()
 
 
 def test_encoder_noise_burst_detected_as_implausible_step(rig):

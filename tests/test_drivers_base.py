@@ -124,6 +124,58 @@ def test_lifecycle_rules_sim():
                            "INACTIVE -> ACTIVE", "ACTIVE -> INACTIVE", "INACTIVE -> SHUTDOWN"]
 
 
+def test_a_failed_quick_stop_leaves_the_set_in_fault_and_the_loop_reports_it():
+    """A backend whose stop fails (the bus refuses it): quick_stop raises, the set is FAULT (the drives'
+    state unknown: no write until fault_reset and activate) with an event; under the loop the trip is
+    recorded with the stop's error and the run ends with the drives FAULT, not ACTIVE."""
+    from drivers.base import DriveWiring
+    from rtctrl.assembly import Assembly
+    from rtctrl.loop.clock import SimulatedClock
+    from rtctrl.loop.sinks import ArraySink
+
+    class StopRefused(SimDriveSet):
+        refuse = False
+
+        def _quick_stop(self):
+            if self.refuse:
+                raise OSError("bus gone")
+            super()._quick_stop()
+
+        def _read(self):
+            fb = super()._read()
+            if self.plant.k == 40:                            # a drive fault: the supervisor trips
+                self.refuse = True
+                fb.fault[1] = True
+            return fb
+
+    cfg = _cfg()
+    drives = StopRefused(lambda: build_plant(cfg), cfg.robot.u_max)
+    drives.configure()
+    drives.activate()
+    drives.refuse = True
+    with pytest.raises(OSError, match="bus gone"):
+        drives.quick_stop()
+    assert drives.state == DriveState.FAULT
+    assert any(code == "fault" and "quick stop failed (OSError: bus gone)" in text for _t, code, text in drives.events)
+    with pytest.raises(DriveStateError):
+        drives.write(np.zeros(4))
+    drives.refuse = False
+    drives.fault_reset()
+    drives.activate()
+    assert drives.state == DriveState.ACTIVE
+    drives.shutdown()
+
+    parts = Assembly(dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, duration=0.2)))
+    drives = StopRefused.open(cfg.drives, DriveWiring(period=parts.period, torque_limit=cfg.robot.u_max,
+                                                      plant_factory=parts.plant))
+    res = parts.run(clock=SimulatedClock(), drives=drives, controller=parts.controller(), sinks=[ArraySink(200)])
+    drives.shutdown()
+    assert res.reason == "safety" and res.final["state"] == "FAULT"
+    assert "quick stop" not in res.safety_text and res.summary()["safety_name"] == "drive_fault"
+    assert any(kind == "drive" and "quick stop failed" in text for _t, kind, text, _d in res.events)
+    assert [d["quick_stop_error"] for _t, kind, _x, d in res.events if kind == "safety"] == ["OSError: bus gone"]
+
+
 def test_registry_and_config_errors():
     assert backend_class("canopen402").__name__ == "CiA402DriveSet"
     with pytest.raises(ConfigError) as exc:

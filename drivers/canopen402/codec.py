@@ -31,6 +31,12 @@ from drivers.canopen402.state402 import CW_SHUTDOWN
 #: kinds of a :attr:`Samples.notices` entry ``(kind, drive index, value, extra)``
 NOTICE_HEARTBEAT = 0    # value = NMT state, extra = 0
 NOTICE_EMCY = 1         # value = error code (0 = error reset), extra = error register
+NOTICE_EMCY_UNREADABLE = 2   # an EMCY frame too short for its error code: value = its length, extra = 0
+NOTICE_BUS_OFF = 3      # drive index -1 (the bus): value = error class, extra = 0
+NOTICE_BUS_ERROR = 4    # drive index -1: value = error class, extra = data[1] (controller error levels)
+
+#: bytes an EMCY frame needs for what the master reads of it: error code (2) and error register (1)
+EMCY_MIN_LENGTH = 3
 
 _TPDO = 2               # route of a TPDO1 frame (not a notice)
 _TWO_PI = 2.0 * math.pi
@@ -98,12 +104,13 @@ class Samples:
     sample are the arrays of the :class:`Feedback` the decoder fills. The
     lists: ``fresh`` TPDO received this cycle; ``step`` rad encoder step since
     the previous fresh sample (NaN: not fresh or no previous sample); ``gap``
-    periods that step spans; ``hb_seen`` s time of the last heartbeat. ``notices``
-    holds this cycle's heartbeat / EMCY frames in arrival order as
-    ``(NOTICE_*, drive index, value, extra)``.
+    periods that step spans; ``hb_seen`` s time of the last heartbeat; ``malformed``
+    the length of a frame on the drive's TPDO1 COB-ID that was not a TPDO1 (-1: none this
+    cycle). ``notices`` holds this cycle's heartbeat / EMCY / bus-error frames in arrival
+    order as ``(NOTICE_*, drive index, value, extra)``.
     """
 
-    __slots__ = ("status", "stale", "fresh", "step", "gap", "hb_seen", "notices")
+    __slots__ = ("status", "stale", "fresh", "step", "gap", "hb_seen", "malformed", "notices")
 
     def __init__(self, fb: Feedback) -> None:
         n = len(fb.status)
@@ -113,6 +120,7 @@ class Samples:
         self.step = [math.nan] * n
         self.gap = [1] * n
         self.hb_seen = [0.0] * n
+        self.malformed = [-1] * n
         self.notices: list[tuple[int, int, int, int]] = []
 
 
@@ -141,13 +149,15 @@ class FeedbackDecoder:
         self._prev = [0.0] * self.n              # angle of the last fresh sample
         self._prev2 = [0.0] * self.n             # ... and of the one before
         self._history = [0] * self.n             # consecutive fresh samples before this one
+        self._error_class = 0                    # the bus error class reported last (0: none yet)
 
     def begin(self) -> None:
         """Start a cycle: no drive fresh, no notices (RT-safe)."""
         s = self.samples
-        fresh = s.fresh
+        fresh, malformed = s.fresh, s.malformed
         for i in range(self.n):
             fresh[i] = False
+            malformed[i] = -1
         s.notices.clear()
 
     def all_fresh(self) -> bool:
@@ -155,13 +165,28 @@ class FeedbackDecoder:
         return all(self.samples.fresh)
 
     def decode(self, msg: can.Message) -> None:
-        """One received frame; frames of other COB-IDs are ignored (RT-safe)."""
+        """One received frame (RT-safe). Only 11-bit data frames are CANopen's: a frame with an
+        extended (29-bit) identifier or a remote request is ignored, whatever its identifier, as are
+        frames of other COB-IDs. An error frame is the bus's: bus-off is noted
+        (:data:`NOTICE_BUS_OFF`), other error classes when they change (:data:`NOTICE_BUS_ERROR`:
+        a bus in trouble sends them by the thousand). A frame on a drive's COB-ID that is not of its
+        kind's length is no sample: a TPDO1 of another length leaves the drive not fresh (its
+        length noted in :attr:`Samples.malformed`), an EMCY too short to read is noted
+        (:data:`NOTICE_EMCY_UNREADABLE`), an empty heartbeat is not counted as one."""
+        if msg.is_error_frame:
+            self._bus_error(msg.arbitration_id, msg.data)
+            return
+        if msg.is_extended_id or msg.is_remote_frame:
+            return
         route = self._route.get(msg.arbitration_id)
         if route is None:
             return
         kind, i = route
         data = msg.data
         if kind == _TPDO:
+            if len(data) != self.codec.size:
+                self.samples.malformed[i] = len(data)
+                return
             sw, pos, tq = self.codec.unpack_from(data)
             fb = self.fb
             fb.status[i] = sw
@@ -169,10 +194,22 @@ class FeedbackDecoder:
             fb.torque[i] = tq * self.nm_per_raw
             self.samples.fresh[i] = True
         elif kind == NOTICE_HEARTBEAT:
-            self.samples.hb_seen[i] = self._clock()
-            self.samples.notices.append((NOTICE_HEARTBEAT, i, data[0], 0))
+            if data:
+                self.samples.hb_seen[i] = self._clock()
+                self.samples.notices.append((NOTICE_HEARTBEAT, i, data[0], 0))
+        elif len(data) < EMCY_MIN_LENGTH:
+            self.samples.notices.append((NOTICE_EMCY_UNREADABLE, i, len(data), 0))
         else:
             self.samples.notices.append((NOTICE_EMCY, i, data[0] | data[1] << 8, data[2]))
+
+    def _bus_error(self, error_class: int, data: bytes | bytearray) -> None:
+        """An error frame of the CAN controller: bus-off always noted, other classes when they change."""
+        notices = self.samples.notices
+        if error_class & pr.CAN_ERR_BUSOFF:
+            notices.append((NOTICE_BUS_OFF, -1, error_class, 0))
+        elif error_class != self._error_class:
+            notices.append((NOTICE_BUS_ERROR, -1, error_class, data[1] if len(data) > 1 else 0))
+        self._error_class = error_class
 
     def end(self) -> None:
         """After the drain: staleness, encoder step and velocity of every drive (RT-safe)."""

@@ -6,15 +6,18 @@ drives already faulted and the limits, and returns what it found, in order; it
 changes nothing (the master marks the faults, zeroes the command and records the
 events). Checks, in this order:
 
-1. the cycle's heartbeat / EMCY frames in arrival order: an NMT state other than
-   operational (``heartbeat_lost``), an EMCY with a non-zero error code (``emcy``,
-   reported even for a drive already faulted), an EMCY error reset (``info``);
+1. the cycle's heartbeat / EMCY / bus-error frames in arrival order: an NMT state other than
+   operational (``heartbeat_lost``), an EMCY with a non-zero error code or too short to read
+   one (``emcy``, reported even for a drive already faulted), an EMCY error reset (``info``),
+   the bus going off (``fault`` of every drive, drive index -1: the bus), another CAN error
+   class (``info``, when the class changes);
 2. per drive: when its TPDO is fresh, an encoder step above
    ``max_velocity x period`` per period of the gap (``fault``, "encoder jump"), the
    statusword fault bit, or - while the drives are enabled - a state other than
    OPERATION ENABLED (``fault``); when it is missing, the first miss
-   (``tpdo_missed``, information) and ``tpdo_timeout_cycles`` consecutive misses
-   (``timeout``); then no heartbeat for ``heartbeat_consumer`` (``heartbeat_lost``).
+   (``tpdo_missed``, information, naming the length of a frame of another length on its
+   COB-ID) and ``tpdo_timeout_cycles`` consecutive misses (``timeout``); then no heartbeat for
+   ``heartbeat_consumer`` (``heartbeat_lost``).
 
 A drive faults once: after its first fault (before this cycle or earlier in this
 cycle's checks) only EMCY frames are still reported for it.
@@ -27,7 +30,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 
 from drivers.base import EV_EMCY, EV_FAULT, EV_HEARTBEAT, EV_INFO, EV_MISSED, EV_TIMEOUT
-from drivers.canopen402.codec import NOTICE_HEARTBEAT
+from drivers.canopen402.codec import NOTICE_BUS_ERROR, NOTICE_BUS_OFF, NOTICE_EMCY_UNREADABLE, NOTICE_HEARTBEAT
 from drivers.canopen402.protocol import EMCY_NAMES, NMT_OPERATIONAL
 from drivers.canopen402.state402 import S402, is_fault, state_of
 
@@ -37,7 +40,8 @@ if TYPE_CHECKING:
 
 
 class Finding(NamedTuple):
-    """One detection: drive index, event code (``EV_*``), event text, whether it faults the drive."""
+    """One detection: drive index (-1: the bus, every drive), event code (``EV_*``), event text,
+    whether it faults the drive(s)."""
 
     drive: int
     code: str
@@ -80,6 +84,18 @@ def detect(samples: Samples, faulted: np.ndarray, now: float, enabled: bool, lim
             if value != NMT_OPERATIONAL and not down[i]:
                 down[i] = True
                 found.append(Finding(i, EV_HEARTBEAT, f"node {ids[i]} NMT state {value} (not operational)", True))
+        elif kind == NOTICE_BUS_OFF:
+            if not all(down):
+                down = [True] * len(ids)
+                found.append(Finding(-1, EV_FAULT, f"CAN bus off (error frame class 0x{value:03X}): no frame "
+                                     "reaches the drives", True))
+        elif kind == NOTICE_BUS_ERROR:
+            found.append(Finding(-1, EV_INFO, f"CAN error frame class 0x{value:03X} (controller 0x{extra:02X})",
+                                 False))
+        elif kind == NOTICE_EMCY_UNREADABLE:
+            down[i] = True
+            found.append(Finding(i, EV_EMCY, f"node {ids[i]} EMCY frame of {value} bytes: its error code is "
+                                 "unreadable", True))
         elif value:
             down[i] = True
             name = EMCY_NAMES.get(value)
@@ -110,7 +126,9 @@ def detect(samples: Samples, faulted: np.ndarray, now: float, enabled: bool, lim
         else:
             missed = stale[i]
             if missed == 1:
-                found.append(Finding(i, EV_MISSED, f"node {nid} TPDO missing", False))
+                odd = samples.malformed[i]
+                found.append(Finding(i, EV_MISSED, f"node {nid} TPDO missing" + (
+                    f" (a frame of {odd} bytes on its COB-ID ignored)" if odd >= 0 else ""), False))
             if missed == limits.tpdo_timeout_cycles and not down[i]:
                 down[i] = True
                 found.append(Finding(i, EV_TIMEOUT, f"node {nid} TPDO missing {limits.tpdo_timeout_cycles} cycles "

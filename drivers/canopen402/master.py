@@ -267,17 +267,33 @@ class CiA402DriveSet(DriveSet):
         self._send_cycle(self._open_bus())      # controlword stays ENABLE OPERATION (set by activate)
 
     def _quick_stop(self) -> None:
+        """Quick-stop RPDOs to every drive, then (unless a SYNC is pending) the SYNC that latches them.
+        Every frame is tried even when one fails to send (a full transmit buffer refuses one frame,
+        not the others); the first error is raised after the last frame."""
         self._enabled = False
         self._out.set_controlword(CW_QUICK_STOP)
         self._out.zero_torque()
         bus = self._bus
         if bus is None:
             return
+        error: Exception | None = None
+        frames = self._out.pack()
+        if not self._pending:
+            frames = [*frames, self._out.sync]
+        for msg in frames:
+            try:
+                bus.send(msg)
+                self.frames_sent += 1
+            except Exception as exc:  # noqa: BLE001 - the other drives must still get their stop
+                error = error or exc
         if self._pending:
-            self._send_rpdos(bus)
-            self._sync_after_read = True
+            self._sync_after_read = True           # the pending SYNC's feedback first, then this SYNC
         else:
-            self._send_cycle(bus)
+            self._pending = True
+            if self._peer is not None:
+                self._peer.poll()
+        if error is not None:
+            raise error
 
     def _on_fault(self) -> None:
         self._out.zero_torque()
@@ -322,7 +338,10 @@ class CiA402DriveSet(DriveSet):
         fb.t = now = self._clock()
         for found in detect(dec.samples, fb.fault, now, self._enabled, self._limits):
             if found.fault:
-                fb.fault[found.drive] = True
+                if found.drive < 0:                     # the bus: every drive
+                    fb.fault[:] = True
+                else:
+                    fb.fault[found.drive] = True
                 self._out.zero_torque()
                 self._last_fault = found.text
             self._event(found.code, found.text)

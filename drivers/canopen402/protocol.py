@@ -77,6 +77,11 @@ EMCY_NAMES: dict[int, str] = {
     EMCY_LIVENESS: "master cycle counter stuck",
 }
 
+# --------------------------------------------------------------------------- CAN error frames
+# SocketCAN reports the controller's errors as error frames (python-can: ``is_error_frame``), the
+# error class in the identifier bits (linux/can/error.h); other interfaces deliver none.
+CAN_ERR_BUSOFF = 0x040          # the controller went bus-off: it neither sends nor receives
+
 # --------------------------------------------------------------------------- CiA 402 abort connection
 #: Abort connection option code 0x6007: the drive's reaction to a communication failure (RPDO / SYNC
 #: timeout, stuck master cycle counter) while OPERATION ENABLED.
