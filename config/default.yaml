@@ -175,7 +175,7 @@ telemetry:                      # zenoh keys rtctrl/<name>/{telemetry,status,eve
   ring_capacity: 8192           # records, shared-memory ring loop -> sidecar; a sidecar this far behind drops (counted) (>= 16)
   sidecar_nice: 10              # nice value of the sidecar process (0..19); it also avoids loop.realtime.cpu when set
   sidecar_restarts: 3           # a dead (or hung) sidecar is restarted this often per run, each time into <stem>-2.mcap, -3 ...; 0 = never
-  sidecar_grace: 0.5            # s, command plane on: no sidecar (no remote stop) for this long -> the loop stops the robot
+  sidecar_grace: 2.0            # s, command plane on: no live sidecar (no remote stop) for this long -> the loop stops the robot
   commands: false               # serve the command plane .../cmd/<verb> (restrict senders with zenoh ACL: config/zenoh-acl.json5)
   command_verbs: [enable, disable, stop, start_trajectory, fault_reset]  # verbs accepted when commands are on
   command_timeout: 1.0          # s, a command the loop has not taken by then expires: not carried out, error reply (> 0, <= 30)

@@ -72,11 +72,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         getattr(module, "on_start", lambda: None)()
         module.add_arguments(subparsers[chosen])
     args = parser.parse_args(argv)
+    module = _command_module(args._command)
     try:
         from rtctrl import config
 
         cfg = config.load(args.config, args.overrides)
-        return int(_command_module(args._command).run(args, cfg) or 0)
+        return int(module.run(args, cfg) or 0)
     except ConfigError as exc:
         print(f"rtctrl: config error: {exc}", file=sys.stderr)
         return 2
@@ -86,6 +87,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("rtctrl: interrupted", file=sys.stderr)
         return 130
+    finally:
+        getattr(module, "on_exit", lambda: None)()
 
 
 if __name__ == "__main__":

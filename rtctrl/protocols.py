@@ -115,10 +115,15 @@ class Command(Protocol):
 class CommandSource(Protocol):
     """The loop's side of the command plane: a mailbox polled once per cycle. ``lost`` is
     True while the process serving it is gone (no remote stop can arrive), ``lost_since``
-    the time (CLOCK_MONOTONIC s) it became so; both plain attribute reads, RT-safe."""
+    the time (CLOCK_MONOTONIC s) it became so (None while not lost); ``heartbeat`` a count
+    the serving process advances while it runs (unchanged: hung or gone); all plain reads,
+    RT-safe."""
 
     lost: bool
     lost_since: float | None
+
+    @property
+    def heartbeat(self) -> int: ...
 
     def poll_command(self) -> Command | None:
         """The next waiting command, or None. RT-safe on the empty path."""

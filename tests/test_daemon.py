@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from rtctrl import assembly, config
+from rtctrl.commands.run import STOP_SIGNALS
 from timing_fixtures import LIFTED_TIMING
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,7 +83,7 @@ def test_hil_run_completes_the_trajectory_and_tracks_like_the_sim_backend(tmp_pa
     assert s["tracking_rms"] < 0.01
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1])
 def test_a_signal_during_motion_ends_disabled_with_zero_torque_and_exit_0(tmp_path, sig):
     long = [*SHORT, "trajectory.duration=20", "trajectory.t_end=25", CT]
     proc = _start(_cmd(HIL, tmp_path / "s.json", sets=long))
@@ -110,15 +111,41 @@ def test_a_recording_folder_that_cannot_be_made_is_one_config_line(tmp_path):
     assert len(lines) == 1 and lines[0].startswith("rtctrl: config error: recording.folder: cannot create"), err
 
 
-def test_a_fatal_fault_exits_non_zero_with_one_clear_line(tmp_path):
-    # no emulated drives on the bus: nobody answers the boot-up wait
+def test_a_fatal_fault_exits_non_zero_with_one_clear_line_and_leaves_no_recording(tmp_path):
+    # no emulated drives on the bus: nobody answers the boot-up wait. The drives are configured
+    # before the recording starts: a failed start leaves no (empty) file for the retention to count
+    sets = [s for s in SHORT if not s.startswith("recording.")] + [
+        "recording.enabled=true", f"recording.folder={tmp_path / 'rec'}", "recording.keep_files=1"]
     proc = _start(_cmd(HIL, tmp_path / "f.json", "--set", "drives.emulate=none", "--set", "drives.boot_timeout=0.3",
-                       sets=[*SHORT, CT]))
+                       sets=[*sets, CT]))
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 1
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("rtctrl: error: ") and "Traceback" not in err
     assert not (tmp_path / "f.json").exists()
+    assert not (tmp_path / "rec").exists() or not any((tmp_path / "rec").iterdir())
+
+
+_AFTER_THE_RUN = """
+import os, signal, sys
+from rtctrl import cli
+code = cli.main(sys.argv[1:])
+ignored = all(signal.getsignal(s) == signal.SIG_IGN for s in (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1))
+os.kill(os.getpid(), signal.SIGTERM)            # as a late 'systemctl stop' would, while the interpreter exits
+print("ignored" if ignored else "not ignored", flush=True)
+sys.exit(code)
+"""
+
+
+def test_a_signal_after_the_run_does_not_change_its_exit_code(tmp_path):
+    """Once the run is over (summary printed, exit code decided) the stop signals are ignored: CPython
+    puts the default handlers back while it exits, which would turn exit 0 into -15."""
+    cmd = _cmd(DEFAULT, tmp_path / "s.json", "--duration", "0.2", sets=[*SHORT, CT])
+    proc = subprocess.run([sys.executable, "-c", _AFTER_THE_RUN, *cmd[3:]], cwd=ROOT, env=_env(),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().endswith("ignored") and "not ignored" not in proc.stdout
+    assert json.loads((tmp_path / "s.json").read_text())["reason"] == "completed"
 
 
 def _running(proc: subprocess.Popen) -> None:
@@ -252,7 +279,7 @@ def test_a_signal_during_the_set_up_never_enables_the_drives(tmp_path, sig):
     proc = _start(_cmd(DEFAULT, tmp_path / "s.json", sets=sets))
     try:
         end = time.monotonic() + 60
-        while not _catches(proc.pid, signal.SIGQUIT):    # the daemon's own handlers are in place (the last)
+        while not all(_catches(proc.pid, s) for s in STOP_SIGNALS):    # the daemon's own handlers are in place
             assert proc.poll() is None and time.monotonic() < end, proc.stderr.read()
             time.sleep(0.01)
         proc.send_signal(sig)

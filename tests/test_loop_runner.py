@@ -173,10 +173,12 @@ class Mailbox:
         self.replies = []
         self.lost = False
         self.lost_since = None
+        self.heartbeat = 0                  # a live sidecar's count: it advances with every poll
 
     def poll_command(self):
         cmd = self.pending.pop(self.polls, None)
         self.polls += 1
+        self.heartbeat += 1
         return cmd
 
     def reply(self, cmd, ok, text):
@@ -463,5 +465,62 @@ def test_a_lost_sidecar_stops_the_robot_when_the_command_plane_is_on():
 
     res, sink = _command_run(_cfg(), Dying({}))
     assert res.reason == "safety" and res.safety == SafetyCode.SIDECAR_LOST and res.safety_cycle == 300
-    assert "command plane (remote stop) is gone" in res.safety_text
+    assert "(dead): the command plane (remote stop) is gone" in res.safety_text
     assert res.final["state"] in ("INACTIVE", "FAULT") and res.final["torque"] == [0.0] * 4
+
+
+def test_a_hung_sidecar_stops_the_robot_after_the_grace_and_a_restart_within_it_does_not():
+    """A sidecar that is alive but silent (SIGSTOP, a stuck disk: its heartbeat stops) is as lost as
+    a dead one once telemetry.sidecar_grace has passed: safety stop, whatever its watcher's own (10 s)
+    hang timeout. A restart shorter than the grace (dead, then back with a new heartbeat) ends
+    nothing: the run goes on to the stop command."""
+    import time
+
+    class Hung(Mailbox):
+        def poll_command(self):
+            if 300 <= self.polls < 300_000:      # (then a stop: a loop that never trips ends, and fails below)
+                self.polls += 1                  # polled, but the heartbeat stands still
+                return None
+            return super().poll_command()
+
+    res, _ = _command_run(_cfg("telemetry.sidecar_grace=0.05"), Hung({300_000: "stop"}))
+    assert res.reason == "safety" and res.safety == SafetyCode.SIDECAR_LOST and res.safety_cycle > 300
+    assert "no live sidecar for more than 0.05 s (silent)" in res.safety_text
+
+    class Restarted(Mailbox):
+        reads = 0                                # the loop reads the heartbeat once per cycle
+
+        @property
+        def heartbeat(self):
+            self.reads += 1
+            if self.reads == 300:                # dies: no heartbeat, the loop does not poll a lost mailbox
+                self.lost, self.lost_since = True, time.monotonic()
+            elif self.reads == 320:              # back: a new sidecar, counting from its own start
+                self.lost, self.lost_since = False, None
+            return 299 if 300 <= self.reads < 320 else self.reads
+
+        @heartbeat.setter
+        def heartbeat(self, value):
+            pass
+
+    res, _ = _command_run(_cfg(), Restarted({400: "stop"}))
+    assert res.reason == "stopped" and res.safety == SafetyCode.OK and res.cycles > 400
+
+
+def test_a_stop_command_during_the_start_up_gate_is_taken_and_the_drives_are_never_enabled():
+    """The gate polls the mailbox: a stop ends the run before the enable (0 cycles, drives never
+    enabled, the stop answered); another verb is refused with the reason."""
+    cfg = _cfg("loop.gate_seconds=0.2", "loop.allow_degraded=true")
+    box = Mailbox({0: "enable", 3: "stop"})
+    parts = Assembly(cfg)
+    drives = parts.drives()
+    try:
+        res = parts.run(clock=MonotonicClock(cfg.loop.spin), drives=drives, controller=parts.controller(),
+                        commands=box)
+        assert drives.state == DriveState.INACTIVE
+    finally:
+        drives.shutdown()
+    assert res.reason == "stopped" and res.cycles == 0
+    assert box.replies == [("enable", False, "enable refused: the start-up gate is running (only stop is taken)"),
+                           ("stop", True, "stopping: the drives are not enabled")]
+    assert not any(text == "INACTIVE -> ACTIVE" for _t, kind, text, _d in res.events if kind == "drive")

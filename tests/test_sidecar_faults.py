@@ -333,3 +333,51 @@ def test_sidecar_memory_stays_flat(tmp_path):
     # the old unbounded buffer grew 6 MB over the second half; allocator and zenoh noise reach ~2 MB
     assert growth < 3.0, f"RSS grew {growth:.2f} MB over the second half: {np.round(rss, 2).tolist()}"
     json.dumps(res)                                            # the summary is plain JSON
+
+
+def test_a_hung_sidecar_stops_the_robot_after_the_grace_with_the_command_plane_on(tmp_path):
+    """The real loop on a real sidecar (commands on): SIGSTOP of the sidecar stops its heartbeat, and the
+    loop brings the robot to a safe stop after telemetry.sidecar_grace (long before the watcher's own
+    10 s hang timeout), with the drives quick-stopped."""
+    from rtctrl.assembly import Assembly
+    from rtctrl.loop.clock import SimulatedClock
+    from rtctrl.loop.sinks import ArraySink
+    from rtctrl.record import SafetyCode
+
+    cfg = config.load(None, ["telemetry.enabled=true", "telemetry.commands=true", "telemetry.sidecar_grace=0.3",
+                             f"telemetry.listen=[tcp/127.0.0.1:{free_port()}]", f"telemetry.name=hung-{os.getpid()}",
+                             "recording.enabled=false", "controller.kind=computed_torque"])
+    side = sidecar_of(cfg, None, {})
+    side.start()
+
+    class Stopper:                                   # SIGSTOPs the sidecar at cycle 200 (and tells when)
+        def __init__(self, inner):
+            self.inner, self.k, self.stopped = inner, 0, False
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def update(self, k, fb, rec):
+            self.k += 1
+            if self.k == 200:
+                os.kill(side.pid, signal.SIGSTOP)
+                self.stopped = True
+            return self.inner.update(k, fb, rec)
+
+    parts = Assembly(cfg)
+    drives = parts.drives()
+    pid = None
+    try:
+        controller = Stopper(parts.controller())
+        pid = side.pid
+        res = parts.run(clock=SimulatedClock(), drives=drives, controller=controller, sinks=[ArraySink(100)],
+                        commands=side)
+    finally:
+        drives.shutdown()
+        if pid is not None:
+            os.kill(pid, signal.SIGCONT)
+        side.stop()
+    assert controller.stopped
+    assert res.reason == "safety" and res.safety == SafetyCode.SIDECAR_LOST and res.safety_cycle >= 199
+    assert "no live sidecar for more than 0.3 s (silent)" in res.safety_text
+    assert res.final["state"] in ("INACTIVE", "FAULT") and res.final["torque"] == [0.0] * 4

@@ -12,7 +12,9 @@ memory, so that they never hold the loop's GIL.
 
 Stopping and exit codes:
 
-* SIGINT / SIGTERM / SIGHUP / SIGQUIT, at any phase (the handlers are installed
+* SIGINT / SIGTERM / SIGHUP / SIGQUIT, and every other signal that would end the process
+  by default but is not a program fault (:data:`STOP_SIGNALS`: SIGUSR1, SIGUSR2, SIGALRM,
+  the real-time signals ...), at any phase (the handlers are installed
   before the configuration is read): the loop ends at the next cycle boundary, the
   drives are quick-stopped (zero torque) and disabled, the sidecar flushes the
   recording; exit 0. A signal during the set-up (before the loop starts) leaves
@@ -88,8 +90,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write the run summary (statistics, tracking, final drive states, events) as JSON")
 
 
-#: The signals that end the daemon cleanly (quick stop, recording closed), whatever the phase.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+#: The signals that end the daemon cleanly (quick stop, recording closed), whatever the phase: every
+#: signal whose default action ends the process (signal(7)), except the program faults (SEGV, BUS,
+#: FPE, ILL, SYS, TRAP, ABRT: a handler cannot resume those) and SIGPIPE / SIGXFSZ (Python ignores them).
+STOP_SIGNALS = tuple(sorted(
+    {getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGALRM",
+                                         "SIGVTALRM", "SIGPROF", "SIGIO", "SIGPWR", "SIGXCPU", "SIGSTKFLT")
+     if hasattr(signal, name)}
+    | set(range(signal.SIGRTMIN, signal.SIGRTMAX + 1))))
 
 _STOP = StopRequest()
 
@@ -99,7 +107,23 @@ def on_start() -> None:
     :data:`STOP_SIGNALS` only sets the daemon's stop request (a closed terminal, Ctrl-C or
     ``systemctl stop`` at any phase ends in the same clean stop, exit 0)."""
     for sig in STOP_SIGNALS:
-        signal.signal(sig, lambda s, _f: _STOP.set(f"signal {signal.Signals(s).name}"))
+        signal.signal(sig, _on_signal)
+
+
+def _on_signal(signum: int, _frame: Any) -> None:
+    try:
+        name = signal.Signals(signum).name
+    except ValueError:                     # a real-time signal has no name of its own
+        name = f"SIGRTMIN+{signum - signal.SIGRTMIN}"
+    _STOP.set(f"signal {name}")
+
+
+def on_exit() -> None:
+    """Called by the CLI after :func:`run` returned: the run is over, its exit code decided. A late
+    signal of :data:`STOP_SIGNALS` is ignored from here on (CPython puts the default handlers back
+    while it exits, and a default handler would replace the exit code by the signal's)."""
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
@@ -119,9 +143,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         parts = Assembly(cfg)
         design = parts.design()
         controller = parts.controller(design)
-        sidecar, record_path = _start_sidecar(args, cfg, controller, design)
         drives = parts.drives()
-        drives.configure()
+        drives.configure()              # before the recording starts: drives that do not answer leave no file
+        sidecar, record_path = _start_sidecar(args, cfg, controller, design)
         if stop.requested:  # a signal during the set-up (design, sidecar, bus): never enable the drives
             print(f"rtctrl run: {stop.reason} before the loop started: drives not enabled", flush=True)
             return 0

@@ -120,10 +120,12 @@ class StopRequest:
     def set(self, reason: str = "stop requested") -> None:
         """Ask the loop to stop at the next cycle boundary (async-signal-safe: plain stores).
 
-        The drives are then quick-stopped.
+        The drives are then quick-stopped. The first request's ``reason`` is kept (a second signal
+        during the stop does not rename it).
         """
-        self.reason = reason
-        self.requested = True
+        if not self.requested:
+            self.reason = reason
+            self.requested = True
 
 
 @dataclass
@@ -308,8 +310,11 @@ class CycleLoop:
         scratch = new_records(1)[0]
         t0 = clock.now() + period
         done = skipped = 0
+        plane = self.plane
         for i in range(n):
-            if self.stop.requested:               # a signal during the gate: no certificate, no enable
+            if plane is not None:
+                plane.take_stop()
+            if self.stop.requested:               # a signal or a stop command during the gate: no enable
                 break
             t_deadline = t0 + i * period
             if clock.now() > t_deadline + period:
@@ -681,15 +686,42 @@ class _CommandPlane:
                  clock: Clock) -> None:
         self.commands, self.start_distance, self.grace = plane.mailbox, plane.start_distance, plane.grace
         self.drives, self.stop, self.controller, self.clock = drives, stop, controller, clock
+        self._beat = -1                     # the mailbox's heartbeat last seen, and when it changed
+        self._beat_t = time.monotonic()
 
     def check_mailbox(self) -> tuple[SafetyCode, str]:
-        """SIDECAR_LOST once the mailbox has been lost (its process dead) for more than
-        ``grace`` s: no remote ``stop`` can arrive any more. RT-safe (attribute reads)."""
+        """SIDECAR_LOST when no remote ``stop`` can arrive any more: the mailbox's process has been
+        dead (``lost_since``) or silent (its ``heartbeat`` unchanged: hung, or not back from a
+        restart) for more than ``grace`` s. RT-safe (attribute reads)."""
         commands = self.commands
-        if commands.lost and commands.lost_since is not None and time.monotonic() - commands.lost_since > self.grace:
-            return (SafetyCode.SIDECAR_LOST,
-                    f"no sidecar for more than {self.grace:g} s: the command plane (remote stop) is gone")
-        return SafetyCode.OK, ""
+        now = time.monotonic()
+        since = commands.lost_since          # read once: the watcher thread clears it when a restart is ready
+        beat = commands.heartbeat
+        if beat != self._beat:
+            self._beat, self._beat_t = beat, now
+        if since is not None and now - since > self.grace:
+            why = "dead"
+        elif now - self._beat_t > self.grace:
+            why = "silent"
+        else:
+            return SafetyCode.OK, ""
+        return (SafetyCode.SIDECAR_LOST,
+                f"no live sidecar for more than {self.grace:g} s ({why}): the command plane (remote stop) is gone")
+
+    def take_stop(self) -> None:
+        """Before the drives are enabled (the start-up gate): carry out a ``stop`` from the mailbox,
+        refuse every other verb (nothing to act on yet). RT-safe on the empty path."""
+        commands = self.commands
+        if commands.lost:
+            return
+        cmd = commands.poll_command()
+        while cmd is not None:
+            if cmd.verb == "stop":
+                self.stop.set("stop command")
+                commands.reply(cmd, True, "stopping: the drives are not enabled")
+            else:
+                commands.reply(cmd, False, f"{cmd.verb} refused: the start-up gate is running (only stop is taken)")
+            cmd = commands.poll_command()
 
     def serve(self, fb: Any, k_traj: int, running: bool) -> tuple[int, bool]:
         """Carry out the mailbox's next command, if any, on the last feedback ``fb``; returns the

@@ -87,6 +87,9 @@ _EVENT_FIELDS = (("kind", 32), ("text", 200))
 STATS_KEEP = 16384
 #: s without a heartbeat of the sidecar's loop after which the watcher kills and restarts it.
 HANG_TIMEOUT = 10.0
+#: s :meth:`Sidecar.stop` waits for the sidecar to drain and close before it kills it: with the kill's
+#: own wait (5 s) well inside the unit's ``TimeoutStopSec=20s`` (deploy/rtctrl.service).
+STOP_TIMEOUT = 8.0
 #: s the start waits for an answer to the liveliness query on the robot name.
 NAME_CHECK_TIMEOUT = 1.0
 #: s a restarted sidecar waits for a subscriber before it publishes its restart event anyway.
@@ -481,8 +484,10 @@ class Sidecar:
         self._chan.replies.push((cmd.id, bool(ok), text.encode(errors="replace")[:200]))
 
     # ------------------------------------------------------------------ stop
-    def stop(self, timeout: float = 30.0) -> dict:
+    def stop(self, timeout: float = STOP_TIMEOUT) -> dict:
         """Let the sidecar drain and close everything; return the summary. Not RT; idempotent.
+        A sidecar that has not finished within ``timeout`` s (hung: SIGSTOP, a stuck disk) is killed
+        (its summary ``sidecar: timeout``).
 
         The summary:
 
@@ -511,7 +516,7 @@ class Sidecar:
             if self._watcher.is_alive() and self._child is not None:
                 self._timed_out = True
                 self._child.proc.kill()            # did not drain in time
-                self._watcher.join(10)
+                self._watcher.join(5)
         outcome = self._summary()
         self._result = outcome
         self._cleanup()
