@@ -457,7 +457,8 @@ def test_frames_that_are_not_canopen_data_frames_are_no_drive_sample(rig, foreig
     stale = []
     for _ in range(4):                                       # the first read still has node 1's TPDO
         frame = {"extended": can.Message(arbitration_id=0x181, data=_tpdo_of(r, 0), is_extended_id=True),
-                 "error": can.Message(arbitration_id=0x181, data=_tpdo_of(r, 0), is_error_frame=True),
+                 "error": can.Message(arbitration_id=0x181, data=_tpdo_of(r, 0), is_error_frame=True,
+                                      is_extended_id=False),
                  "remote": can.Message(arbitration_id=0x181, is_remote_frame=True, dlc=8, is_extended_id=False)}
         r.listener.send(frame[foreign])
         stale.append(int(r.cycle([0.0] * 4).stale[0]))
@@ -485,22 +486,36 @@ def test_frames_of_a_wrong_length_are_no_sample_and_raise_nothing(rig):
     assert any(code == "emcy" and "2 bytes" in text for _t, code, text in r.drives.events)
 
 
+def _error_frame(ident, data):
+    return can.Message(arbitration_id=ident, data=bytes(data), is_error_frame=True, is_extended_id=False)
+
+
 def test_bus_off_faults_every_drive_and_other_bus_errors_are_information(rig):
-    """SocketCAN's error frames: a controller error class is an information event when it changes (not
-    per frame), bus-off faults every drive in the read that sees it."""
-    r = rig().up()
+    """SocketCAN's error frames (the socketcan interface; here its frames on the virtual bus): any error
+    frame is an information event at most once a second of the master's clock (a sick bus sends
+    thousands), bus-off faults every drive in the read that sees it."""
+    r = rig(bus=RefusingBus, interface="socketcan").up()
     r.cycle([0.0] * 4)
     for _ in range(3):                                       # BUSERROR | CRTL, TX error passive: noted once
-        r.listener.send(can.Message(arbitration_id=0x084, data=bytes([0, 0x20, 0, 0, 0, 0, 0, 0]),
-                                    is_error_frame=True))
+        r.listener.send(_error_frame(0x084, [0, 0x20, 0, 0, 0, 0, 0, 0]))
         r.cycle([0.0] * 4)
     infos = [text for _t, code, text in r.drives.events if code == "info" and "error frame" in text]
-    assert infos == ["CAN error frame class 0x084 (controller 0x20)"] and r.drives.state == DriveState.ACTIVE
-    r.listener.send(can.Message(arbitration_id=0x044, data=bytes(8), is_error_frame=True))   # CRTL | BUSOFF
+    assert infos == ["CAN error frame 0x084 (data[1] 0x20)"] and r.drives.state == DriveState.ACTIVE
+    r.listener.send(_error_frame(0x044, bytes(8)))           # CRTL | BUSOFF
     fb = r.cycle([0.0] * 4)
     assert r.drives.state == DriveState.FAULT and fb.fault.all()
     assert [text for _t, code, text in r.drives.events if code == "fault"] == [
         "CAN bus off (error frame class 0x044): no frame reaches the drives"]
+
+
+def test_an_error_frame_of_another_interface_is_information_only(rig):
+    """Other interfaces' error frames carry identifiers of their own: never read as SocketCAN's bus-off."""
+    r = rig().up()                                           # interface: virtual
+    r.cycle([0.0] * 4)
+    r.listener.send(_error_frame(0x044, bytes(8)))
+    fb = r.cycle([0.0] * 4)
+    assert r.drives.state == DriveState.ACTIVE and not fb.fault.any()
+    assert any(code == "info" and text.startswith("CAN error frame 0x044") for _t, code, text in r.drives.events)
 
 
 def test_a_quick_stop_sends_every_frame_it_can_and_a_failed_one_faults_the_set(rig):
@@ -761,3 +776,19 @@ def test_deadlines_run_from_the_frames_receive_timestamps():
     emu = Emulated402Drives(build_plant(cfg), channel="unused", bus=given, node_ids=(1,))
     assert not emu.rx_timestamps                                # an unknown bus: its timestamps are not trusted
     emu.close()
+
+
+def test_a_quick_stop_whose_sync_is_refused_leaves_no_sync_pending(rig):
+    """The SYNC of a quick stop refused: the next read sends its own (the drives answer it), instead of
+    waiting for the feedback of a SYNC that never went out."""
+    r = rig(bus=RefusingBus).up()
+    r.cycle([0.2] * 4)
+    r.clock.t += TS
+    r.drives.read()                                          # no SYNC pending: the stop brings its own
+    r.bus.refuse = lambda msg: msg.arbitration_id == 0x080
+    with pytest.raises(can.CanOperationError):
+        r.drives.quick_stop()
+    r.bus.refuse = None
+    fb = r.cycle()
+    assert fb.stale.tolist() == [0, 0, 0, 0] and r.drives.state == DriveState.FAULT
+    assert all(r.emu.node(n).state == S402.QUICK_STOP_ACTIVE for n in r.dcfg.node_ids)

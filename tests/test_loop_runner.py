@@ -269,6 +269,52 @@ def test_command_plane_survives_a_safety_trip_until_fault_reset():
     assert np.linalg.norm(recs["y"][-1] - ref.sample(ref.t_end)[0]) < 1e-3
 
 
+def test_a_sidecar_lost_while_a_trip_waits_for_fault_reset_ends_the_run():
+    """Tripped, the command plane waits for fault_reset; the sidecar then dies: no fault_reset nor stop can
+    come any more, so the run ends (safety) instead of reading the drives for ever."""
+    import time
+
+    class DiesLater(Mailbox):
+        def poll_command(self):
+            if self.polls == 60:                 # long after the trip at cycle 10
+                self.lost, self.lost_since = True, time.monotonic() - 10.0
+            return super().poll_command()
+
+    res, sink = _command_run(_cfg(), DiesLater({}), Wrapped(build_controller(_cfg()), 10,
+                                                            lambda k, u, rec: u * np.nan))
+    assert res.reason == "safety" and res.safety == SafetyCode.NONFINITE and res.safety_cycle == 10
+    safety = [e for e in sink.events if e[1] == "safety"]
+    assert len(safety) == 2 and safety[1][3]["name"] == "sidecar_lost" and "(dead)" in safety[1][2]
+    assert res.final["state"] in ("INACTIVE", "FAULT") and res.final["torque"] == [0.0] * 4
+
+
+def test_a_stop_action_that_fails_at_the_end_makes_the_run_a_safety_stop():
+    """The run completed, but its stop action failed (the drives are FAULT, their state unknown): not a
+    clean 'completed' (exit 0) but a safety stop, with the event."""
+    from drivers.base import DriveWiring
+    from sim_hw.sim_drive import SimDriveSet
+
+    class DeactivateFails(SimDriveSet):
+        def _deactivate(self):
+            raise OSError("bus gone")
+
+        def _quick_stop(self):                   # _safe's fallback fails too
+            raise OSError("bus gone")
+
+    cfg = _cfg("trajectory.t_end=0.1")
+    parts = Assembly(cfg)
+    drives = DeactivateFails.open(cfg.drives, DriveWiring(period=parts.period, torque_limit=cfg.robot.u_max,
+                                                          plant_factory=parts.plant))
+    sink = ArraySink(parts.n_cycles)
+    try:
+        res = parts.run(clock=SimulatedClock(), drives=drives, controller=parts.controller(), sinks=[sink])
+    finally:
+        drives.shutdown()
+    assert res.reason == "safety" and res.safety == SafetyCode.DRIVE_FAULT and res.final["state"] == "FAULT"
+    assert "after the stop action of a completed run" in res.safety_text
+    assert [e[3]["quick_stop_error"] for e in sink.events if e[1] == "safety"] == ["OSError: bus gone"]
+
+
 def test_a_trip_not_reset_ends_the_command_run_as_a_safety_stop():
     cfg = _cfg()
     box = Mailbox({30: "stop"})

@@ -33,7 +33,10 @@ NOTICE_HEARTBEAT = 0    # value = NMT state, extra = 0
 NOTICE_EMCY = 1         # value = error code (0 = error reset), extra = error register
 NOTICE_EMCY_UNREADABLE = 2   # an EMCY frame too short for its error code: value = its length, extra = 0
 NOTICE_BUS_OFF = 3      # drive index -1 (the bus): value = error class, extra = 0
-NOTICE_BUS_ERROR = 4    # drive index -1: value = error class, extra = data[1] (controller error levels)
+NOTICE_BUS_ERROR = 4    # drive index -1: value = error class (SocketCAN) or identifier, extra = data[1]
+
+#: s between two :data:`NOTICE_BUS_ERROR` notices at most (a sick bus sends error frames by the thousand)
+BUS_ERROR_SPACING = 1.0
 
 #: bytes an EMCY frame needs for what the master reads of it: error code (2) and error register (1)
 EMCY_MIN_LENGTH = 3
@@ -132,7 +135,7 @@ class FeedbackDecoder:
     """
 
     def __init__(self, node_ids: Sequence[int], fb: Feedback, *, counts_per_rev: int, rated_torque: float,
-                 period: float, clock: Callable[[], float]) -> None:
+                 period: float, clock: Callable[[], float], error_classes: bool = False) -> None:
         self.n = len(node_ids)
         self.fb = fb
         self.samples = Samples(fb)
@@ -149,7 +152,10 @@ class FeedbackDecoder:
         self._prev = [0.0] * self.n              # angle of the last fresh sample
         self._prev2 = [0.0] * self.n             # ... and of the one before
         self._history = [0] * self.n             # consecutive fresh samples before this one
-        self._error_class = 0                    # the bus error class reported last (0: none yet)
+        #: error frames carry SocketCAN's error class bits (python-can's socketcan interface); other
+        #: interfaces' error frames have vendor-specific identifiers: information only, never bus-off
+        self.error_classes = error_classes
+        self._error_t = -math.inf                # when a bus error was noted last
 
     def begin(self) -> None:
         """Start a cycle: no drive fresh, no notices (RT-safe)."""
@@ -167,9 +173,10 @@ class FeedbackDecoder:
     def decode(self, msg: can.Message) -> None:
         """One received frame (RT-safe). Only 11-bit data frames are CANopen's: a frame with an
         extended (29-bit) identifier or a remote request is ignored, whatever its identifier, as are
-        frames of other COB-IDs. An error frame is the bus's: bus-off is noted
-        (:data:`NOTICE_BUS_OFF`), other error classes when they change (:data:`NOTICE_BUS_ERROR`:
-        a bus in trouble sends them by the thousand). A frame on a drive's COB-ID that is not of its
+        frames of other COB-IDs. An error frame is the bus's: with SocketCAN's error classes
+        (``error_classes``) bus-off is noted (:data:`NOTICE_BUS_OFF`); any other error frame at most
+        once per :data:`BUS_ERROR_SPACING` (:data:`NOTICE_BUS_ERROR`: a bus in trouble sends them by
+        the thousand). A frame on a drive's COB-ID that is not of its
         kind's length is no sample: a TPDO1 of another length leaves the drive not fresh (its
         length noted in :attr:`Samples.malformed`), an EMCY too short to read is noted
         (:data:`NOTICE_EMCY_UNREADABLE`), an empty heartbeat is not counted as one."""
@@ -202,14 +209,16 @@ class FeedbackDecoder:
         else:
             self.samples.notices.append((NOTICE_EMCY, i, data[0] | data[1] << 8, data[2]))
 
-    def _bus_error(self, error_class: int, data: bytes | bytearray) -> None:
-        """An error frame of the CAN controller: bus-off always noted, other classes when they change."""
+    def _bus_error(self, ident: int, data: bytes | bytearray) -> None:
+        """An error frame of the CAN controller: bus-off always noted, the others spaced out."""
         notices = self.samples.notices
-        if error_class & pr.CAN_ERR_BUSOFF:
-            notices.append((NOTICE_BUS_OFF, -1, error_class, 0))
-        elif error_class != self._error_class:
-            notices.append((NOTICE_BUS_ERROR, -1, error_class, data[1] if len(data) > 1 else 0))
-        self._error_class = error_class
+        if self.error_classes and ident & pr.CAN_ERR_BUSOFF:
+            notices.append((NOTICE_BUS_OFF, -1, ident, 0))
+            return
+        now = self._clock()
+        if now - self._error_t >= BUS_ERROR_SPACING:
+            self._error_t = now
+            notices.append((NOTICE_BUS_ERROR, -1, ident, data[1] if len(data) > 1 else 0))
 
     def end(self) -> None:
         """After the drain: staleness, encoder step and velocity of every drive (RT-safe)."""
@@ -244,6 +253,7 @@ class FeedbackDecoder:
         self.samples.stale[:] = 0
         for i in range(self.n):
             self._history[i] = 0
+        self._error_t = -math.inf
         self.heartbeats_seen(now)
 
     def heartbeats_seen(self, now: float) -> None:

@@ -10,7 +10,7 @@ events). Checks, in this order:
    operational (``heartbeat_lost``), an EMCY with a non-zero error code or too short to read
    one (``emcy``, reported even for a drive already faulted), an EMCY error reset (``info``),
    the bus going off (``fault`` of every drive, drive index -1: the bus), another CAN error
-   class (``info``, when the class changes);
+   frame (``info``, spaced out by the decoder);
 2. per drive: when its TPDO is fresh, an encoder step above
    ``max_velocity x period`` per period of the gap (``fault``, "encoder jump"), the
    statusword fault bit, or - while the drives are enabled - a state other than
@@ -85,13 +85,14 @@ def detect(samples: Samples, faulted: np.ndarray, now: float, enabled: bool, lim
                 down[i] = True
                 found.append(Finding(i, EV_HEARTBEAT, f"node {ids[i]} NMT state {value} (not operational)", True))
         elif kind == NOTICE_BUS_OFF:
-            if not all(down):
+            text = f"CAN bus off (error frame class 0x{value:03X}): no frame reaches the drives"
+            if all(down):
+                found.append(Finding(-1, EV_INFO, text, False))          # the root cause, all the same
+            else:
                 down = [True] * len(ids)
-                found.append(Finding(-1, EV_FAULT, f"CAN bus off (error frame class 0x{value:03X}): no frame "
-                                     "reaches the drives", True))
+                found.append(Finding(-1, EV_FAULT, text, True))
         elif kind == NOTICE_BUS_ERROR:
-            found.append(Finding(-1, EV_INFO, f"CAN error frame class 0x{value:03X} (controller 0x{extra:02X})",
-                                 False))
+            found.append(Finding(-1, EV_INFO, f"CAN error frame 0x{value:03X} (data[1] 0x{extra:02X})", False))
         elif kind == NOTICE_EMCY_UNREADABLE:
             down[i] = True
             found.append(Finding(i, EV_EMCY, f"node {ids[i]} EMCY frame of {value} bytes: its error code is "

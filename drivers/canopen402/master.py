@@ -86,7 +86,8 @@ class CiA402DriveSet(DriveSet):
         self.period = float(period)
         self._out = CommandFrames(node_ids, rated_torque=drives_cfg.rated_torque, sync_cob_id=drives_cfg.sync_cob_id)
         self._in = FeedbackDecoder(node_ids, self.feedback, counts_per_rev=drives_cfg.counts_per_rev,
-                                   rated_torque=drives_cfg.rated_torque, period=self.period, clock=clock)
+                                   rated_torque=drives_cfg.rated_torque, period=self.period, clock=clock,
+                                   error_classes=drives_cfg.interface == "socketcan")
         self.budget = cycle_budget(self.period, drives_cfg.bitrate, self.n, self._out.codec.size,
                                    self._in.codec.size, drives_cfg.heartbeat_producer)
         check_budget(self.budget, drives_cfg.bus_load_max)
@@ -277,10 +278,7 @@ class CiA402DriveSet(DriveSet):
         if bus is None:
             return
         error: Exception | None = None
-        frames = self._out.pack()
-        if not self._pending:
-            frames = [*frames, self._out.sync]
-        for msg in frames:
+        for msg in self._out.pack():
             try:
                 bus.send(msg)
                 self.frames_sent += 1
@@ -289,9 +287,14 @@ class CiA402DriveSet(DriveSet):
         if self._pending:
             self._sync_after_read = True           # the pending SYNC's feedback first, then this SYNC
         else:
-            self._pending = True
-            if self._peer is not None:
-                self._peer.poll()
+            try:
+                bus.send(self._out.sync)
+                self.frames_sent += 1
+                self._pending = True               # (only a SYNC sent has feedback to wait for)
+                if self._peer is not None:
+                    self._peer.poll()
+            except Exception as exc:  # noqa: BLE001
+                error = error or exc
         if error is not None:
             raise error
 

@@ -79,7 +79,8 @@ EMCY_NAMES: dict[int, str] = {
 
 # --------------------------------------------------------------------------- CAN error frames
 # SocketCAN reports the controller's errors as error frames (python-can: ``is_error_frame``), the
-# error class in the identifier bits (linux/can/error.h); other interfaces deliver none.
+# error class in the identifier bits (linux/can/error.h); other interfaces' error frames carry
+# identifiers of their own (vendor-specific).
 CAN_ERR_BUSOFF = 0x040          # the controller went bus-off: it neither sends nor receives
 
 # --------------------------------------------------------------------------- CiA 402 abort connection

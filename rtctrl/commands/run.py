@@ -145,8 +145,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         controller = parts.controller(design)
         drives = parts.drives()
         drives.configure()              # before the recording starts: drives that do not answer leave no file
-        sidecar, record_path = _start_sidecar(args, cfg, controller, design)
-        if stop.requested:  # a signal during the set-up (design, sidecar, bus): never enable the drives
+        if not stop.requested:          # (a signal during the set-up: no recording either)
+            sidecar, record_path = _start_sidecar(args, cfg, controller, design)
+        if stop.requested:  # a signal during the set-up (design, bus, sidecar): never enable the drives
             print(f"rtctrl run: {stop.reason} before the loop started: drives not enabled", flush=True)
             return 0
         gate = cfg.loop.gate_seconds

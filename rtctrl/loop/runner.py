@@ -212,8 +212,9 @@ class CommandPlane:
 
     mailbox: CommandSource
     start_distance: Callable[[np.ndarray], float]
-    #: s the mailbox may stay lost (its process dead) before the robot is stopped
-    grace: float = 0.5
+    #: s the mailbox may stay dead or silent (no heartbeat) before the robot is stopped
+    #: (``telemetry.sidecar_grace``)
+    grace: float = 2.0
 
 
 class CycleLoop:
@@ -516,14 +517,19 @@ class CycleLoop:
                     if e2 > err_max:
                         err_max = e2
                 if sup.tripped and sup.cycle == k:     # tripped in this cycle
-                    for sink in sinks:
-                        sink.push_event(now(), "safety", sup.describe(),
-                                        {"code": int(sup.code), "name": SAFETY[int(sup.code)], "cycle": sup.cycle,
-                                         "quick_stop_error": sup.quick_stop_error})
+                    _safety_event(sinks, now(), sup)
                     if plane is None or sup.code == SafetyCode.SIDECAR_LOST:
                         reason = "safety"          # (no fault_reset can come without the sidecar)
                         break
                     running = False                # the command plane waits for fault_reset
+                elif sup.tripped and plane is not None:   # waiting for a fault_reset that needs the sidecar
+                    lost, lost_text = plane.check_mailbox()
+                    if lost != SafetyCode.OK:
+                        for sink in sinks:
+                            sink.push_event(now(), "safety", f"{sup.describe()}; then {lost_text}",
+                                            {"code": int(lost), "name": SAFETY[int(lost)], "cycle": k})
+                        reason = "safety"          # no fault_reset nor stop can come any more
+                        break
                 if stats.pending >= _STATS_FLUSH_AT:   # one bounded chunk (simulated: all), in the time left before the
                     t_flush = now()                    # next deadline (with a margin: twice the budget)
                     if t_deadline + period - t_flush > 2.0 * flush.value:
@@ -543,8 +549,10 @@ class CycleLoop:
             self.stalls, self.stall_max = stalls, stall_max
 
     def _stop_drives(self) -> None:
-        """The stop action of how the cycles ended (see the module docstring)."""
+        """The stop action of how the cycles ended (see the module docstring). A stop action that leaves
+        the drives FAULT (it failed: their state is unknown) makes the run's end a safety stop."""
         drives = self.drives
+        faulted = drives.state == DriveState.FAULT
         if self.reason == "completed":
             _safe(drives.deactivate, drives)
         elif self.reason == "stopped":
@@ -552,6 +560,10 @@ class CycleLoop:
             for sink in self.sinks:
                 sink.push_event(self.clock.now(), "stop", self.stop.reason or "stop requested",
                                 {"cycle": self.deadlines.k})
+        if drives.state == DriveState.FAULT and not faulted and not self.sup.tripped:
+            self.sup.trip(self.deadlines.k, SafetyCode.DRIVE_FAULT,
+                          f"the drives are FAULT after the stop action of a {self.reason} run (it failed)")
+            _safety_event(self.sinks, self.clock.now(), self.sup)
         if self.sup.tripped:
             self.reason = "safety"                 # the command plane's run ended with the trip not reset
 
@@ -641,6 +653,13 @@ def platform_facts(realtime: dict[str, Any]) -> dict[str, Any]:
     except OSError:
         facts["locked_kb"] = None
     return facts
+
+
+def _safety_event(sinks: Sequence[RecordSink], t: float, sup: Supervisor) -> None:
+    """The one event of a trip, to every sink (not RT: once per trip)."""
+    for sink in sinks:
+        sink.push_event(t, "safety", sup.describe(), {"code": int(sup.code), "name": SAFETY[int(sup.code)],
+                                                      "cycle": sup.cycle, "quick_stop_error": sup.quick_stop_error})
 
 
 def _safe(action: Callable[[], None], drives: DriveSet) -> None:

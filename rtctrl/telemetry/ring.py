@@ -75,6 +75,7 @@ REPLY_DTYPE = np.dtype([("id", "u8"), ("ok", "?"), ("text", "S200")])
 #: * ``valid_from`` (sidecar): first id issued by the live sidecar; older ones are a dead sidecar's;
 #: * ``durable`` (sidecar): records (ring index) handed to the OS in a closed chunk of the recording.
 CONTROL_FIELDS = ("closed", "ready", "heartbeat", "consumer_pid", "taken", "next_id", "valid_from", "durable")
+_CONTROL_INDEX = {name: i for i, name in enumerate(CONTROL_FIELDS)}
 #: Prefix of every segment's name (then ``<pid>-<start time>-<random hex>``).
 SHM_PREFIX = "rtctrl-"
 _SHM_DIR = Path("/dev/shm")
@@ -323,14 +324,14 @@ class Channel:
         return self._shm.name
 
     def get(self, field: str) -> int:
-        """One control word (see :data:`CONTROL_FIELDS`)."""
+        """One control word (see :data:`CONTROL_FIELDS`). RT-safe (the loop reads the heartbeat per cycle)."""
         assert self._ctrl is not None, "channel closed"
-        return int(self._ctrl[CONTROL_FIELDS.index(field)])
+        return int(self._ctrl[_CONTROL_INDEX[field]])
 
     def set(self, field: str, value: int) -> None:
         """Store one control word; each word has one writer (see :data:`CONTROL_FIELDS`)."""
         assert self._ctrl is not None, "channel closed"
-        self._ctrl[CONTROL_FIELDS.index(field)] = value
+        self._ctrl[_CONTROL_INDEX[field]] = value
 
     def mark_consumer(self) -> None:
         """Called by the sidecar once it is ready to consume."""

@@ -244,6 +244,7 @@ class Sidecar:
         self._child: _Child | None = None
         self._children: list[_Child] = []
         self._watcher: threading.Thread | None = None
+        self._starting: _Child | None = None        # a child the watcher is starting (a restart)
         self._stopping = threading.Event()
         self._replay = ReplayGuard()
         self._result: dict | None = None
@@ -413,8 +414,11 @@ class Sidecar:
         index = dead.part.index + 1
         path = None if self._setup.record_path is None else _part_path(self._setup.record_path, index)
         part = _Part(index, path, dict(self.gaps[-1]), tuple(self._replay.entries()), False)
-        child = self._spawn(part)
-        kind, detail = self._await_ready(child, 30.0)
+        child = self._starting = self._spawn(part)
+        try:
+            kind, detail = self._await_ready(child, 30.0)
+        finally:
+            self._starting = None
         if kind != "ready":
             self._reap(child, 5.0)
             self.gaps[-1].setdefault("restart_errors", []).append(detail)
@@ -513,9 +517,11 @@ class Sidecar:
         self.sink.close()
         if self._watcher is not None:
             self._watcher.join(timeout)
-            if self._watcher.is_alive() and self._child is not None:
+            if self._watcher.is_alive():
                 self._timed_out = True
-                self._child.proc.kill()            # did not drain in time
+                for child in (self._child, self._starting):   # did not drain in time (or still starting)
+                    if child is not None:
+                        child.proc.kill()
                 self._watcher.join(5)
         outcome = self._summary()
         self._result = outcome
