@@ -499,8 +499,16 @@ def test_bus_off_faults_every_drive_and_other_bus_errors_are_information(rig):
     for _ in range(3):                                       # BUSERROR | CRTL, TX error passive: noted once
         r.listener.send(_error_frame(0x084, [0, 0x20, 0, 0, 0, 0, 0, 0]))
         r.cycle([0.0] * 4)
+    r.listener.send(_error_frame(0x088, [0, 0, 0, 0, 0, 0, 0, 0]))   # another class within the second: not noted
+    r.cycle([0.0] * 4)
     infos = [text for _t, code, text in r.drives.events if code == "info" and "error frame" in text]
     assert infos == ["CAN error frame 0x084 (data[1] 0x20)"] and r.drives.state == DriveState.ACTIVE
+    for _ in range(int(round(1.0 / TS))):                    # a second later: noted again
+        r.cycle([0.0] * 4)
+    r.listener.send(_error_frame(0x088, [0, 0, 0, 0, 0, 0, 0, 0]))
+    r.cycle([0.0] * 4)
+    infos = [text for _t, code, text in r.drives.events if code == "info" and "error frame" in text]
+    assert infos[1:] == ["CAN error frame 0x088 (data[1] 0x00)"] and r.drives.state == DriveState.ACTIVE
     r.listener.send(_error_frame(0x044, bytes(8)))           # CRTL | BUSOFF
     fb = r.cycle([0.0] * 4)
     assert r.drives.state == DriveState.FAULT and fb.fault.all()

@@ -280,12 +280,60 @@ def test_a_sidecar_lost_while_a_trip_waits_for_fault_reset_ends_the_run():
                 self.lost, self.lost_since = True, time.monotonic() - 10.0
             return super().poll_command()
 
-    res, sink = _command_run(_cfg(), DiesLater({}), Wrapped(build_controller(_cfg()), 10,
-                                                            lambda k, u, rec: u * np.nan))
-    assert res.reason == "safety" and res.safety == SafetyCode.NONFINITE and res.safety_cycle == 10
+    class Bounded(ArraySink):                     # a loop that reads for ever is stopped, and fails below
+        def push(self, rec):
+            super().push(rec)
+            if len(self.records) >= 5000:
+                stop.set("test bound")
+
+    cfg = _cfg()
+    stop = StopRequest()
+    parts = Assembly(cfg)
+    drives = parts.drives()
+    sink = Bounded(5000)
+    try:
+        res = parts.run(clock=SimulatedClock(), drives=drives, sinks=[sink], stop=stop, commands=DiesLater({}),
+                        controller=Wrapped(build_controller(cfg), 10, lambda k, u, rec: u * np.nan))
+    finally:
+        drives.shutdown()
+    assert not stop.requested and res.reason == "safety" and res.safety == SafetyCode.NONFINITE
+    assert res.safety_cycle == 10
     safety = [e for e in sink.events if e[1] == "safety"]
     assert len(safety) == 2 and safety[1][3]["name"] == "sidecar_lost" and "(dead)" in safety[1][2]
     assert res.final["state"] in ("INACTIVE", "FAULT") and res.final["torque"] == [0.0] * 4
+
+
+def test_a_drive_fault_during_the_final_deactivate_makes_the_run_a_safety_stop():
+    """A drive faults while the completed run's deactivate runs (it raises, as the CAN master's does on a
+    faulted drive): the quick stop that follows succeeds, the next read finds the fault (FAULT): no trip
+    says why, so the run's end is a safety stop, not 'completed'."""
+    from drivers.base import DriveWiring
+    from rtctrl.errors import DriveFaultError
+    from sim_hw.sim_drive import SimDriveSet
+
+    class FaultsOnDeactivate(SimDriveSet):
+        broken = False
+
+        def _deactivate(self):
+            self.broken = True
+            raise DriveFaultError("drive 2 faulted during the disable")
+
+        def _read(self):
+            fb = super()._read()
+            fb.fault[1] = self.broken
+            return fb
+
+    cfg = _cfg("trajectory.t_end=0.1")
+    parts = Assembly(cfg)
+    drives = FaultsOnDeactivate.open(cfg.drives, DriveWiring(period=parts.period, torque_limit=cfg.robot.u_max,
+                                                             plant_factory=parts.plant))
+    try:
+        res = parts.run(clock=SimulatedClock(), drives=drives, controller=parts.controller())
+    finally:
+        drives.shutdown()
+    assert res.reason == "safety" and res.safety == SafetyCode.DRIVE_FAULT and res.final["state"] == "FAULT"
+    assert res.final["fault"] == [False, True, False, False]
+    assert "after the stop action of a completed run" in res.safety_text
 
 
 def test_a_stop_action_that_fails_at_the_end_makes_the_run_a_safety_stop():

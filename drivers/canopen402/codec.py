@@ -156,6 +156,7 @@ class FeedbackDecoder:
         #: interfaces' error frames have vendor-specific identifiers: information only, never bus-off
         self.error_classes = error_classes
         self._error_t = -math.inf                # when a bus error was noted last
+        self._bus_off = False                    # bus-off noted (again only after reset(): a fault reset)
 
     def begin(self) -> None:
         """Start a cycle: no drive fresh, no notices (RT-safe)."""
@@ -174,9 +175,9 @@ class FeedbackDecoder:
         """One received frame (RT-safe). Only 11-bit data frames are CANopen's: a frame with an
         extended (29-bit) identifier or a remote request is ignored, whatever its identifier, as are
         frames of other COB-IDs. An error frame is the bus's: with SocketCAN's error classes
-        (``error_classes``) bus-off is noted (:data:`NOTICE_BUS_OFF`); any other error frame at most
-        once per :data:`BUS_ERROR_SPACING` (:data:`NOTICE_BUS_ERROR`: a bus in trouble sends them by
-        the thousand). A frame on a drive's COB-ID that is not of its
+        (``error_classes``) bus-off is noted (:data:`NOTICE_BUS_OFF`, once until :meth:`reset`); any
+        other error frame at most once per :data:`BUS_ERROR_SPACING` (:data:`NOTICE_BUS_ERROR`: a bus
+        in trouble sends them by the thousand). A frame on a drive's COB-ID that is not of its
         kind's length is no sample: a TPDO1 of another length leaves the drive not fresh (its
         length noted in :attr:`Samples.malformed`), an EMCY too short to read is noted
         (:data:`NOTICE_EMCY_UNREADABLE`), an empty heartbeat is not counted as one."""
@@ -212,7 +213,8 @@ class FeedbackDecoder:
     def _bus_error(self, ident: int, data: bytes | bytearray) -> None:
         """An error frame of the CAN controller: bus-off always noted, the others spaced out."""
         notices = self.samples.notices
-        if self.error_classes and ident & pr.CAN_ERR_BUSOFF:
+        if self.error_classes and ident & pr.CAN_ERR_BUSOFF and not self._bus_off:
+            self._bus_off = True
             notices.append((NOTICE_BUS_OFF, -1, ident, 0))
             return
         now = self._clock()
@@ -254,6 +256,7 @@ class FeedbackDecoder:
         for i in range(self.n):
             self._history[i] = 0
         self._error_t = -math.inf
+        self._bus_off = False
         self.heartbeats_seen(now)
 
     def heartbeats_seen(self, now: float) -> None:

@@ -20,7 +20,8 @@ floats. It ends in one of three ways (``RunResult.reason``):
                command older than ``loop.max_command_age``, a lost sidecar with the
                command plane on, an exception in read/update/write) ->
                ``drives.quick_stop()`` in that same cycle, ``safety`` set in the record,
-               one event.
+               one event; or the drives are FAULT after the stop action of a completed or
+               stopped run (it failed: their state is unknown), one event.
 
 Time-true overrun (``loop.overrun: skip``, the default): after a cycle that ends past
 the next deadline the passed deadlines are skipped and counted, the drives and the
@@ -38,8 +39,11 @@ clock that stands still holds the robot there.
 not end at the trajectory's end, on ``disable`` or on a safety trip; it reads
 the drives every cycle (controller update and write only while they are
 ACTIVE; ``u`` = 0 in the other records, whose y / xhat / r keep the last
-controlled cycle's values) until ``stop`` or a signal. It starts as without
-the plane: drives enabled, trajectory running. The verbs
+controlled cycle's values) until ``stop`` or a signal, or until the sidecar serving
+the mailbox is lost (``telemetry.sidecar_grace``: dead, or silent) -- also while a trip
+waits for ``fault_reset``, which could then never come. It starts as without
+the plane: drives enabled, trajectory running. During the start-up gate only ``stop``
+is taken. The verbs
 (:func:`rtctrl.command_rules.refusal` says when each is allowed):
 
 ``disable``           ``drives.deactivate()``; the trajectory clock stops.
@@ -296,6 +300,7 @@ class CycleLoop:
             self._stop_drives()
             final = _settle(drives, clock, self.period)
             self.sup.check_events(sinks)           # the stop's own drive events, recorded too
+            self._check_final()
         return self._result(session.facts, final)
 
     def _gate(self, realtime: dict[str, Any]) -> dict[str, Any]:
@@ -527,7 +532,8 @@ class CycleLoop:
                     if lost != SafetyCode.OK:
                         for sink in sinks:
                             sink.push_event(now(), "safety", f"{sup.describe()}; then {lost_text}",
-                                            {"code": int(lost), "name": SAFETY[int(lost)], "cycle": k})
+                                            {"code": int(lost), "name": SAFETY[int(lost)], "cycle": k,
+                                             "quick_stop_error": sup.quick_stop_error})
                         reason = "safety"          # no fault_reset nor stop can come any more
                         break
                 if stats.pending >= _STATS_FLUSH_AT:   # one bounded chunk (simulated: all), in the time left before the
@@ -549,10 +555,8 @@ class CycleLoop:
             self.stalls, self.stall_max = stalls, stall_max
 
     def _stop_drives(self) -> None:
-        """The stop action of how the cycles ended (see the module docstring). A stop action that leaves
-        the drives FAULT (it failed: their state is unknown) makes the run's end a safety stop."""
+        """The stop action of how the cycles ended (see the module docstring)."""
         drives = self.drives
-        faulted = drives.state == DriveState.FAULT
         if self.reason == "completed":
             _safe(drives.deactivate, drives)
         elif self.reason == "stopped":
@@ -560,12 +564,18 @@ class CycleLoop:
             for sink in self.sinks:
                 sink.push_event(self.clock.now(), "stop", self.stop.reason or "stop requested",
                                 {"cycle": self.deadlines.k})
-        if drives.state == DriveState.FAULT and not faulted and not self.sup.tripped:
-            self.sup.trip(self.deadlines.k, SafetyCode.DRIVE_FAULT,
-                          f"the drives are FAULT after the stop action of a {self.reason} run (it failed)")
-            _safety_event(self.sinks, self.clock.now(), self.sup)
         if self.sup.tripped:
             self.reason = "safety"                 # the command plane's run ended with the trip not reset
+
+    def _check_final(self) -> None:
+        """Drives left FAULT at the end with no trip to say why (the stop action failed, or a drive
+        faulted during it or the reads after it): their state is unknown, so the run's end is a
+        safety stop, not a clean one. ``safety_cycle`` is then the cycle after the last."""
+        if self.drives.state == DriveState.FAULT and not self.sup.tripped:
+            self.sup.trip(self.deadlines.k, SafetyCode.DRIVE_FAULT,
+                          f"the drives are FAULT after the stop action of a {self.reason} run")
+            _safety_event(self.sinks, self.clock.now(), self.sup)
+            self.reason = "safety"
 
     def _result(self, realtime: dict[str, Any], final: dict[str, Any]) -> RunResult:
         sinks, sup = self.sinks, self.sup

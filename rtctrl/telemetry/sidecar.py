@@ -244,7 +244,6 @@ class Sidecar:
         self._child: _Child | None = None
         self._children: list[_Child] = []
         self._watcher: threading.Thread | None = None
-        self._starting: _Child | None = None        # a child the watcher is starting (a restart)
         self._stopping = threading.Event()
         self._replay = ReplayGuard()
         self._result: dict | None = None
@@ -414,11 +413,8 @@ class Sidecar:
         index = dead.part.index + 1
         path = None if self._setup.record_path is None else _part_path(self._setup.record_path, index)
         part = _Part(index, path, dict(self.gaps[-1]), tuple(self._replay.entries()), False)
-        child = self._starting = self._spawn(part)
-        try:
-            kind, detail = self._await_ready(child, 30.0)
-        finally:
-            self._starting = None
+        child = self._spawn(part)
+        kind, detail = self._await_ready(child, 30.0)
         if kind != "ready":
             self._reap(child, 5.0)
             self.gaps[-1].setdefault("restart_errors", []).append(detail)
@@ -519,8 +515,8 @@ class Sidecar:
             self._watcher.join(timeout)
             if self._watcher.is_alive():
                 self._timed_out = True
-                for child in (self._child, self._starting):   # did not drain in time (or still starting)
-                    if child is not None:
+                for child in list(self._children):   # did not drain in time (or a restart still starting)
+                    if child.proc.is_alive():
                         child.proc.kill()
                 self._watcher.join(5)
         outcome = self._summary()
