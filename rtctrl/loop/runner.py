@@ -530,10 +530,7 @@ class CycleLoop:
                 elif sup.tripped and plane is not None:   # waiting for a fault_reset that needs the sidecar
                     lost, lost_text = plane.check_mailbox()
                     if lost != SafetyCode.OK:
-                        for sink in sinks:
-                            sink.push_event(now(), "safety", f"{sup.describe()}; then {lost_text}",
-                                            {"code": int(lost), "name": SAFETY[int(lost)], "cycle": k,
-                                             "quick_stop_error": sup.quick_stop_error})
+                        _safety_event(sinks, now(), sup, lost, f"{sup.describe()}; then {lost_text}", k)
                         reason = "safety"          # no fault_reset nor stop can come any more
                         break
                 if stats.pending >= _STATS_FLUSH_AT:   # one bounded chunk (simulated: all), in the time left before the
@@ -665,11 +662,15 @@ def platform_facts(realtime: dict[str, Any]) -> dict[str, Any]:
     return facts
 
 
-def _safety_event(sinks: Sequence[RecordSink], t: float, sup: Supervisor) -> None:
-    """The one event of a trip, to every sink (not RT: once per trip)."""
-    for sink in sinks:
-        sink.push_event(t, "safety", sup.describe(), {"code": int(sup.code), "name": SAFETY[int(sup.code)],
-                                                      "cycle": sup.cycle, "quick_stop_error": sup.quick_stop_error})
+def _safety_event(sinks: Sequence[RecordSink], t: float, sup: Supervisor, code: SafetyCode | None = None,
+                  text: str | None = None, cycle: int | None = None) -> None:
+    """The event of a trip (or of ``code`` ending a tripped run at ``cycle``), to every sink. Not RT:
+    once per trip."""
+    code = sup.code if code is None else code
+    for sink in sinks:                           # a dict of its own per sink, as every event has
+        sink.push_event(t, "safety", sup.describe() if text is None else text,
+                        {"code": int(code), "name": SAFETY[int(code)], "cycle": sup.cycle if cycle is None else cycle,
+                         "quick_stop_error": sup.quick_stop_error})
 
 
 def _safe(action: Callable[[], None], drives: DriveSet) -> None:
