@@ -313,8 +313,13 @@ def test_a_signal_during_the_start_up_gate_never_enables_the_drives(tmp_path):
     assert s["final"]["state"] == "INACTIVE"
 
 
-def test_a_closed_terminal_sighup_to_the_whole_group_stops_cleanly_and_keeps_the_recording(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGUSR1, signal.SIGRTMIN])
+def test_a_stop_signal_to_the_whole_group_stops_cleanly_and_keeps_the_recording(tmp_path, sig):
+    """A closed terminal (SIGHUP), or ``kill -USR1 -- -PGID``, signals the sidecar and multiprocessing's
+    resource tracker too: neither may die of it (a truncated recording, exit 4; a tracker relaunched
+    with a traceback on stderr)."""
     from rtctrl.recording import read_recording
+    from rtctrl.stop_signals import signal_name
 
     mcap = tmp_path / "hup.mcap"
     sets = [s for s in STALL if not s.startswith("recording.")]
@@ -324,14 +329,15 @@ def test_a_closed_terminal_sighup_to_the_whole_group_stops_cleanly_and_keeps_the
     try:
         _running(proc)
         time.sleep(0.3)                                        # mid-run (the stimulus, not a wait)
-        os.killpg(proc.pid, signal.SIGHUP)                     # the terminal closed: the whole group
+        os.killpg(proc.pid, sig)                               # the whole group
         out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 0, err
+    assert "resource_tracker" not in err and "Traceback" not in err, err
     s = json.loads((tmp_path / "h.json").read_text())
-    assert s["reason"] == "stopped" and s["stop_reason"] == "signal SIGHUP"
+    assert s["reason"] == "stopped" and s["stop_reason"] == f"signal {signal_name(sig)}"
     assert s["sidecar"]["ok"] and s["sidecar"]["restarts"] == 0
     rec = read_recording(mcap)                                 # complete: footer, every cycle
     assert len(rec.cycles) == s["cycles"] > 0

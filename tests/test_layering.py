@@ -51,6 +51,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
     "vocabulary": ("rtctrl", "rtctrl.errors", "rtctrl.schema", "rtctrl.record", "rtctrl.command_rules",
                    "rtctrl.protocols", "rtctrl.lazy", "rtctrl.metrics", "rtctrl.budget",
                    "rtctrl.notify",                           # sd_notify: stdlib only
+                   "rtctrl.stop_signals",                     # the stop signals, their mask: stdlib only
                    "rtctrl.jit"),                             # numba kernels: imports numba only
     "model":      ("rtctrl.model.*",),
     "drivers":    ("drivers.*",),

@@ -13,7 +13,7 @@ memory, so that they never hold the loop's GIL.
 Stopping and exit codes:
 
 * SIGINT / SIGTERM / SIGHUP / SIGQUIT, and every other signal that would end the process
-  by default but is not a program fault (:data:`STOP_SIGNALS`: SIGUSR1, SIGUSR2, SIGALRM,
+  by default but is not a program fault (:data:`rtctrl.stop_signals.STOP_SIGNALS`: SIGUSR1, SIGUSR2, SIGALRM,
   the real-time signals ...), at any phase (the handlers are installed
   before the configuration is read): the loop ends at the next cycle boundary, the
   drives are quick-stopped (zero torque) and disabled, the sidecar flushes the
@@ -65,6 +65,7 @@ from typing import TYPE_CHECKING, Any
 
 from rtctrl.loop.runner import StopRequest
 from rtctrl.notify import Notifier
+from rtctrl.stop_signals import STOP_SIGNALS, signal_name
 
 if TYPE_CHECKING:
     from rtctrl.aniso.robot_design import RobotDesigns
@@ -90,15 +91,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write the run summary (statistics, tracking, final drive states, events) as JSON")
 
 
-#: The signals that end the daemon cleanly (quick stop, recording closed), whatever the phase: every
-#: signal whose default action ends the process (signal(7)), except the program faults (SEGV, BUS,
-#: FPE, ILL, SYS, TRAP, ABRT: a handler cannot resume those) and SIGPIPE / SIGXFSZ (Python ignores them).
-STOP_SIGNALS = tuple(sorted(
-    {getattr(signal, name) for name in ("SIGINT", "SIGTERM", "SIGHUP", "SIGQUIT", "SIGUSR1", "SIGUSR2", "SIGALRM",
-                                         "SIGVTALRM", "SIGPROF", "SIGIO", "SIGPWR", "SIGXCPU", "SIGSTKFLT")
-     if hasattr(signal, name)}
-    | set(range(signal.SIGRTMIN, signal.SIGRTMAX + 1))))
-
 _STOP = StopRequest()
 
 
@@ -111,11 +103,7 @@ def on_start() -> None:
 
 
 def _on_signal(signum: int, _frame: Any) -> None:
-    try:
-        name = signal.Signals(signum).name
-    except ValueError:                     # a real-time signal has no name of its own
-        name = f"SIGRTMIN+{signum - signal.SIGRTMIN}"
-    _STOP.set(f"signal {name}")
+    _STOP.set(f"signal {signal_name(signum)}")
 
 
 def on_exit() -> None:

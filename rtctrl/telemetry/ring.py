@@ -50,6 +50,7 @@ import numpy as np
 
 from rtctrl.errors import TelemetryError
 from rtctrl.record import CYCLE_DTYPE
+from rtctrl.stop_signals import stop_signals_blocked
 
 #: Bytes of an event's JSON ``data`` (the start-up gate's timing certificate is the largest:
 #: about 0.5-0.7 kB with the platform facts).
@@ -301,7 +302,10 @@ class Channel:
             raise RingError(f"reply ring capacity {replies} < commands {caps[2]} + stops {caps[3]}: "
                             "a reply could find no slot")
         reclaim_stale()
-        shm = shared_memory.SharedMemory(name=segment_name(), create=True, size=cls.size(caps))  # zero-filled
+        # the first segment starts multiprocessing's resource tracker: with the stop signals blocked, so
+        # that a signal to the whole process group does not kill it (rtctrl.stop_signals)
+        with stop_signals_blocked():
+            shm = shared_memory.SharedMemory(name=segment_name(), create=True, size=cls.size(caps))  # zero-filled
         return cls(shm, caps, owner=True)
 
     @classmethod

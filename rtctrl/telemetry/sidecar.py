@@ -74,6 +74,7 @@ from rtctrl.errors import RtctrlError, TelemetryError
 from rtctrl.record import CYCLE_DTYPE, SAFETY
 from rtctrl.recording.rotation import free_sibling
 from rtctrl.recording.settings import RecordingConfig
+from rtctrl.stop_signals import STOP_SIGNALS, stop_signals_blocked
 from rtctrl.telemetry.commands import MAILBOX, REPLY_MARGIN, STOP_SLOTS, Command, ReplayEntry, ReplayGuard
 from rtctrl.telemetry.ring import EVENT_DATA_BYTES, Channel
 from rtctrl.telemetry.settings import FoxgloveConfig, TelemetryConfig
@@ -282,7 +283,8 @@ class Sidecar:
         proc = self._ctx.Process(target=_main, name=f"rtctrl-sidecar-{self._setup.telemetry.name}", daemon=True,
                                  args=(self._chan.name, self._caps, self._blob, part, send, os.getpid()))
         start_read = self._chan.records.read
-        proc.start()
+        with stop_signals_blocked():          # until its handlers are in (_main): a group's signal must not kill it
+            proc.start()
         send.close()
         child = _Child(part, proc, recv, start_read)
         self._children.append(child)
@@ -987,14 +989,16 @@ def _yield_to_the_loop(nice: int, loop_cpu: int | None) -> None:
 def _main(chan_name: str, caps: tuple[int, ...], setup_blob: bytes, part: _Part, conn: Connection,
           parent_pid: int) -> None:
     """Entry point of the sidecar process."""
+    # Started with the daemon's stop signals blocked (rtctrl.stop_signals), unblocked once handled:
     # Ctrl-C, a closed terminal (SIGHUP) and SIGQUIT go to the whole process group: the loop
-    # decides when we stop, so that the recording is always drained and closed.
-    for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGQUIT):
-        signal.signal(sig, signal.SIG_IGN)
-    # SIGTERM to the whole process group (systemd, kill -- -PGID) reaches us before the loop has pushed
-    # its last cycles: keep consuming until the loop closes the ring, within a grace period.
+    # decides when we stop, so that the recording is always drained and closed. Any other stop
+    # signal (SIGTERM from systemd or kill -- -PGID, SIGUSR1 ...) reaches us before the loop has
+    # pushed its last cycles: keep consuming until the loop closes the ring, within a grace period.
     stopping: list[float] = []
-    signal.signal(signal.SIGTERM, lambda *_: stopping.append(time.monotonic()))
+    for sig in STOP_SIGNALS:
+        terminal = sig in (signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
+        signal.signal(sig, signal.SIG_IGN if terminal else lambda *_: stopping.append(time.monotonic()))
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     lock = threading.Lock()
 
     def report(kind: str, detail: Any) -> None:
