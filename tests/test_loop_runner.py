@@ -601,6 +601,46 @@ def test_a_hung_sidecar_stops_the_robot_after_the_grace_and_a_restart_within_it_
     assert res.reason == "stopped" and res.safety == SafetyCode.OK and res.cycles > 400
 
 
+def test_a_restart_has_the_whole_grace_for_its_first_heartbeat():
+    """The dead rule and the silent rule each have the whole telemetry.sidecar_grace: a restart dead for
+    0.6 of it, then silent for another 0.6 (its first heartbeat waits for the backlog) stops nothing. Found
+    with a real SIGKILLed sidecar (docs/reliability.md): back after 1.65 s of the 2 s grace, silent 0.34 s
+    more, and the loop stopped the robot (sidecar_lost, silent), counting the silence from the dead
+    sidecar's last heartbeat."""
+    import time
+
+    grace = 1.0
+
+    def sleep_until(t):                          # the stimulus: real time passes inside one cycle
+        while (left := t - time.monotonic()) > 0:
+            time.sleep(left)
+
+    class SlowRestart(Mailbox):
+        reads = 0                                # the loop reads the heartbeat once per cycle, after lost_since
+        back = 0.0
+
+        @property
+        def heartbeat(self):
+            self.reads += 1
+            r = self.reads
+            if r == 300:                         # dies
+                self.lost, self.lost_since = True, time.monotonic()
+            elif r == 301:                       # dead (this cycle's check sees it) for 0.6 of the grace
+                sleep_until(self.lost_since + 0.6 * grace)
+            elif r == 302:                       # back, ready
+                self.lost, self.lost_since, self.back = False, None, time.monotonic()
+            elif r == 303:                       # its first batch: silent for another 0.6 of the grace
+                sleep_until(self.back + 0.6 * grace)
+            return 299 if 300 <= r <= 304 else r
+
+        @heartbeat.setter
+        def heartbeat(self, value):
+            pass
+
+    res, _ = _command_run(_cfg(f"telemetry.sidecar_grace={grace}"), SlowRestart({400: "stop"}))
+    assert res.reason == "stopped" and res.safety == SafetyCode.OK and res.cycles > 400, res.safety_text
+
+
 def test_a_stop_command_during_the_start_up_gate_is_taken_and_the_drives_are_never_enabled():
     """The gate polls the mailbox: a stop ends the run before the enable (0 cycles, drives never
     enabled, the stop answered); another verb is refused with the reason."""

@@ -721,13 +721,14 @@ class _CommandPlane:
 
     def check_mailbox(self) -> tuple[SafetyCode, str]:
         """SIDECAR_LOST when no remote ``stop`` can arrive any more: the mailbox's process has been
-        dead (``lost_since``) or silent (its ``heartbeat`` unchanged: hung, or not back from a
-        restart) for more than ``grace`` s. RT-safe (attribute reads)."""
+        dead (``lost_since``) or, alive, silent (its ``heartbeat`` unchanged: hung) for more than
+        ``grace`` s. A restart's silence counts from its return: the time it was dead is the dead
+        rule's, each rule has the whole grace. RT-safe (attribute reads)."""
         commands = self.commands
         now = time.monotonic()
         since = commands.lost_since          # read once: the watcher thread clears it when a restart is ready
         beat = commands.heartbeat
-        if beat != self._beat:
+        if beat != self._beat or since is not None:
             self._beat, self._beat_t = beat, now
         if since is not None and now - since > self.grace:
             why = "dead"

@@ -81,6 +81,7 @@ from rtctrl.telemetry.settings import FoxgloveConfig, TelemetryConfig
 
 _BATCH = 512           # records moved out of the ring per step
 _IDLE_SLEEP = 0.002    # s, sidecar poll period when the ring is empty
+_BEAT_RECORDS = 64     # records written between two heartbeats within a batch
 _TERM_GRACE = 5.0      # s a SIGTERM'd sidecar still waits for the loop to close the ring
 _EVENT_FIELDS = (("kind", 32), ("text", 200))
 #: Cycles whose durations the sidecar keeps for exact percentiles (its stats and the recording's
@@ -443,7 +444,8 @@ class Sidecar:
 
     @property
     def heartbeat(self) -> int:
-        """Passes of the sidecar's consumer loop so far (it stops growing when the sidecar ends). RT-safe;
+        """Heartbeats of the sidecars so far (one per pass of the consumer loop and per 64 records written;
+        a restart continues the count; it stops growing when a sidecar ends or hangs). RT-safe;
         readable until :meth:`stop` releases the channel."""
         return self._chan.get("heartbeat")
 
@@ -782,6 +784,11 @@ class _Consumer:
             self.chan.set("durable", self._written_upto)
 
     # -------------------------------------------------------------- per step
+    def beat(self) -> None:
+        """Advance the channel's ``heartbeat`` (continuing the previous sidecar's count): the loop's
+        and the watcher's sign that this sidecar is alive."""
+        self.chan.set("heartbeat", self.chan.get("heartbeat") + 1)
+
     def step(self) -> int:
         """Move one batch of records and all events; returns the records moved."""
         r0 = self.chan.records.read
@@ -789,6 +796,8 @@ class _Consumer:
         decim = self.tcfg.decimation
         stats, recorder, publisher, counters = self.stats, self.recorder, self.publisher, self.counters
         for i in range(n):
+            if i % _BEAT_RECORDS == _BEAT_RECORDS - 1:
+                self.beat()                   # alive while a long batch (a niced sidecar's backlog) is written
             rec = self.buf[i]
             stats.add_record(rec)
             if recorder is not None:
@@ -1039,8 +1048,8 @@ def _consume(chan: Channel, consumer: _Consumer, stopping: list[float], parent_p
     SIGTERM (time in ``stopping``) is older than the grace period."""
     period = consumer.tcfg.status_period
     t_status = time.monotonic()
-    beat = 0
     while True:
+        consumer.beat()                       # first before the first batch: a restart's backlog takes a while
         closed = (chan.get("closed") or os.getppid() != parent_pid
                   or bool(stopping) and time.monotonic() - stopping[0] > _TERM_GRACE)
         moved = consumer.step()
@@ -1053,6 +1062,4 @@ def _consume(chan: Channel, consumer: _Consumer, stopping: list[float], parent_p
         if moved < _BATCH:
             consumer.idle()
             time.sleep(_IDLE_SLEEP)
-        beat += 1
-        chan.set("heartbeat", beat)
     consumer.report(consumer.status("stopped", time.monotonic() - t_status))
