@@ -42,14 +42,16 @@ class DrivesConfig:
                                         ge=1, le=127)
     rated_torque: float = setting(0.25, unit="N m", doc="motor rated torque 0x6076 at the arm: the unit of target "
                                   "torque 0x6071 and torque actual 0x6077 is 1/1000 of it; checked against the "
-                                  "drives", gt=0)
+                                  "drives (0x6076 holds mN m in 32 bits)", gt=0, le=4_294_967.295)
     counts_per_rev: int = setting(1_048_576, unit="counts/rev", doc="position actual 0x6064 counts per arm "
-                                  "revolution (0x608F); checked against the drives", gt=0)
+                                  "revolution (0x608F, 32 bits); checked against the drives", gt=0, le=2**32 - 1)
     heartbeat_producer: float = setting(0.1, unit="s", doc="heartbeat producer time written to each drive (0x1017)",
                                         gt=0.0, le=65.535)
     heartbeat_consumer: float = setting(0.25, unit="s", doc="no heartbeat from a drive for this long = heartbeat "
-                                        "loss (fault); must exceed heartbeat_producer", gt=0.0)
-    sync_cob_id: int = setting(0x80, doc="COB-ID of the SYNC frame the master sends each cycle (0x1005)",
+                                        "loss (fault); must exceed heartbeat_producer (0x1016 holds ms in 16 "
+                                        "bits)", gt=0.0, le=65.535)
+    sync_cob_id: int = setting(0x80, doc="COB-ID of the SYNC frame the master sends each cycle (0x1005); none "
+                               "of the nodes' own identifiers (EMCY, PDO, SDO, heartbeat: checked)",
                                ge=1, le=0x7FF)
     tpdo_timeout_cycles: int = setting(3, unit="cycles", doc="a drive whose TPDO is missing this many consecutive "
                                        "cycles is faulted (event 'timeout')", ge=1)
@@ -60,11 +62,11 @@ class DrivesConfig:
                                   "(SYNC + RPDO + TPDO + heartbeats, with worst-case bit stuffing)", gt=0.0, le=1.0)
     max_velocity: float = setting(20.0, unit="rad/s", doc="an encoder step larger than max_velocity x period "
                                   "between two fresh samples is implausible (fault 'encoder jump')", gt=0.0)
-    sdo_timeout: float = setting(0.5, unit="s", doc="SDO response timeout during configuration", gt=0.0)
+    sdo_timeout: float = setting(0.5, unit="s", doc="SDO response timeout during configuration", gt=0.0, le=60.0)
     boot_timeout: float = setting(2.0, unit="s", doc="configure(): wait this long for every node's heartbeat",
-                                  gt=0.0)
+                                  gt=0.0, le=600.0)
     enable_timeout: float = setting(1.0, unit="s", doc="activate() / fault_reset(): wait this long for the CiA "
-                                    "402 state machine to reach its target", gt=0.0)
+                                    "402 state machine to reach its target", gt=0.0, le=600.0)
     command_timeout: float = setting(0.2, unit="s", doc="drive-side command timeout: a drive in OPERATION "
                                      "ENABLED that receives no RPDO (or no SYNC) for this long quick-stops by "
                                      "itself and sends EMCY 0x8250 (0x8100 for SYNC); written as the RPDO1 event "

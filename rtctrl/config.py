@@ -104,6 +104,8 @@ class _ConfigLoader(_SafeLoader):
         seen: set[Any] = set()
         for key_node, _ in node.value:
             key = self.construct_object(key_node, deep=True)
+            if isinstance(key, (list, dict)):              # YAML's "? [a, b]" complex keys: no key path
+                raise yaml.YAMLError(f"line {key_node.start_mark.line + 1}: a key must be a name, got {key!r}")
             if key in seen or key == "<<":
                 what = "merge keys (<<) are" if key == "<<" else f"duplicate key {key!r} is"
                 raise yaml.YAMLError(f"line {key_node.start_mark.line + 1}: {what} not allowed")
@@ -349,15 +351,22 @@ def _scalar(tp: Any, value: Any, path: str, meta: Any) -> Any:
     elif tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(path, f"must be an integer, got {value!r}")
+        if abs(value) >= 2**63:
+            raise ConfigError(path, f"must be an integer below 2^63, got one of {value.bit_length()} bits")
     elif tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(path, f"must be a number, got {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:                        # an integer of 309 digits or more
+            raise ConfigError(path, f"must be a finite number, got an integer of {value.bit_length()} bits") from None
         if value != value or value in (float("inf"), float("-inf")):
             raise ConfigError(path, f"must be a finite number, got {value!r}")
     elif tp is str:
         if not isinstance(value, str):
             raise ConfigError(path, f"must be a string, got {value!r}")
+        if "\0" in value:
+            raise ConfigError(path, f"must not contain a NUL character, got {value!r}")
     _check_range(value, path, meta)
     return value
 
@@ -380,18 +389,23 @@ def _check_range(value: Any, path: str, meta: Any) -> None:
 
 def _check_whole(cfg: Config) -> None:
     """Rules that span sections: the reference inside the workspace, the bus budget."""
+    from drivers.canopen402.bus import check_cob_ids
     from drivers.canopen402.bus import check_config as check_bus
     from drivers.settings import check_timeouts
     from rtctrl.model import Robot
     from rtctrl.model.trajectory import Reference
 
-    robot = Robot(cfg.robot)
+    try:
+        robot = Robot(cfg.robot)
+    except RtctrlError as exc:                       # e.g. a sin_beta_min that makes the home pose singular
+        raise ConfigError("robot", str(exc)) from None
     ref = Reference(cfg.trajectory)
     try:
         robot.check_workspace(ref.path_points())
     except RtctrlError as exc:
         raise ConfigError("trajectory", f"leaves the workspace: {exc}") from None
     check_timeouts(cfg.drives, cfg.loop.period, cfg.loop.max_command_age)
+    check_cob_ids(cfg.drives)
     try:
         check_bus(cfg.drives, cfg.loop.period)
     except RtctrlError as exc:

@@ -87,3 +87,7 @@ class TelemetryError(RtctrlError):
 
 class CommandError(RtctrlError, ValueError):
     """A command-plane request failed validation; ``str()`` is the reply text."""
+
+
+class OutputError(RtctrlError):
+    """An output file or folder of a command cannot be written (one line: the path and why)."""

@@ -199,3 +199,16 @@ def test_tuning_search_on_a_short_calibration_run(comparison) -> None:
     assert (c.controller.tuned.q_yr, c.controller.tuned.q_u) == (res.q_yr, res.q_u)
     again = run_controller(c, design).metrics
     assert criterion(again, res.baseline) == pytest.approx(res.criterion, rel=1e-9)
+
+
+def test_cli_compare_that_cannot_write_its_outputs_is_one_line(tmp_path: Path) -> None:
+    """Was (an independent test, 18 Dec): a write error in the outputs (here the file-size limit, as a full
+    disk or a read-only folder) was an OSError traceback."""
+    import resource
+
+    out = tmp_path / "cmp"
+    proc = subprocess.run([sys.executable, "-m", "rtctrl", "compare", "--out", str(out), "--kinds", "computed_torque",
+                           "--duration", "0.2", "--no-progress"], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (5120, 5120)))
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.strip().splitlines()[-1] == f"rtctrl: error: cannot write into {out}: File too large"

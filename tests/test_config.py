@@ -97,6 +97,21 @@ BAD = [
     (["plant.mass_factor=true"], "plant.mass_factor", "number"),
     (["drives.backend=canopen402", "loop.period=0.001"], "loop.period", "of the bus"),
     (["drives.backend=canopen402", "drives.bitrate=125000"], "loop.period", "drives.bitrate"),
+    # found by an independent test (18 Dec): each of these was a traceback or a late exit-1 failure
+    (["loop.period=1" + "0" * 400], "loop.period", "finite number"),             # OverflowError
+    (["drives.node_ids=[1, 2, 3, 1" + "0" * 30 + "]"], "drives.node_ids[3]", "below 2^63"),
+    (["trajectory.duration=1e-170"], "trajectory.duration", ">= 0.001"),        # ZeroDivisionError
+    (["robot.sin_beta_min=0.9999"], "robot", "singular"),                       # a ModelError, exit 1
+    (["design.a=1e6"], "design.a", "<= 100"),                                  # OverflowError in the LMIs
+    (["design.w_u=1e308"], "design.w_u", "<= 1e+09"),                           # OverflowError in the LQR
+    (["disturbance.sigma_w=[1e308, 1, 1, 1]"], "disturbance.sigma_w", "<= 1e+06"),
+    (["disturbance.sigma_w=[1e-200, 1, 1, 1]"], "disturbance.sigma_w", "factor 1e6"),
+    (["drives.counts_per_rev=1000000000000"], "drives.counts_per_rev", "<= 4.29497e+09"),
+    (["drives.rated_torque=1e12"], "drives.rated_torque", "<= 4.29497e+06"),
+    (["drives.sdo_timeout=1e308"], "drives.sdo_timeout", "<= 60"),
+    (["drives.boot_timeout=1e10"], "drives.boot_timeout", "<= 600"),
+    (["drives.backend=canopen402", "drives.sync_cob_id=385"], "drives.sync_cob_id", "TPDO1 identifier of node 1"),
+    (["drives.backend=canopen402", "drives.sync_cob_id=513"], "drives.sync_cob_id", "RPDO1 identifier of node 1"),
 ]
 
 
@@ -156,6 +171,10 @@ def test_hostile_files_are_refused_with_one_line(tmp_path):
         "dupsection.yaml": (b"loop:\n  period: 0.002\nrobot: {}\nloop:\n  spin: 0.0001\n", "duplicate key 'loop'"),
         "bigint.yaml": (b"loop:\n  stale_limit: " + b"9" * 5000 + b"\n", "invalid YAML"),
         "huge.yaml": (b"# " + b"x" * (config.MAX_FILE_BYTES + 10) + b"\n", "bytes, more than"),
+        # found by an independent test (18 Dec): a TypeError and a ValueError traceback before
+        "listkey.yaml": (b"? [a, b]\n: 1\n", "a key must be a name"),
+        "dictkey.yaml": (b"robot:\n  ? {x: 1}\n  : 1\n", "a key must be a name"),
+        "nul.yaml": (b'recording:\n  folder: "/tmp/a\\0b"\n', "recording.folder: must not contain a NUL"),
     }
     for name, (data, word) in cases.items():
         path = tmp_path / name
@@ -188,6 +207,39 @@ def test_a_command_line_value_is_validated_like_the_key_and_named_as_the_option(
     for bad, word in ((float("inf"), "finite"), (-1.0, "> 0"), (1e9, "<=")):
         with pytest.raises(ConfigError, match=f"^--duration: .*{word}"):
             config.with_value(config.default(), "loop.duration", bad, "--duration")
+
+
+def test_command_options_are_checked_before_anything_runs(tmp_path, capsys):
+    """Output paths and numbers of the commands' own options are argparse's one line, exit 2, before any
+    design, run or connection. Was (an independent test, 18 Dec): a --summary-json in a missing folder
+    or onto a folder was a traceback after the run (a safety stop's exit 3 lost); --out below a file,
+    --cache onto a file, --scheduler without a port, monitor --interval -1 were tracebacks."""
+    from rtctrl.cli import main
+
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    cases = [
+        (["run", "--summary-json", str(tmp_path)], "--summary-json", "is a folder"),
+        (["run", "--summary-json", str(tmp_path / "missing" / "s.json")], "--summary-json", "does not exist"),
+        (["run", "--summary-json", str(fifo)], "--summary-json", "not a regular file"),
+        (["compare", "--out", str(afile / "x")], "--out", "is not a folder"),
+        (["study", "--out", str(afile / "x")], "--out", "is not a folder"),
+        (["study", "--out", str(tmp_path / "s"), "--cache", str(afile)], "--cache", "is not a folder"),
+        (["monitor", "--interval", "-1"], "--interval", "must be > 0"),
+        (["monitor", "--duration", "nan"], "--duration", "must be > 0"),
+        (["monitor", "--timeout", "1e308"], "--timeout", "at most a year"),
+        (["monitor", "--expect", "-1"], "--expect", ">= 1"),
+    ]
+    for argv, option, word in cases:
+        with pytest.raises(SystemExit) as info:
+            main(argv)
+        err = capsys.readouterr().err.strip().splitlines()[-1]
+        assert info.value.code == 2 and f"argument {option}" in err and word in err, (argv, err)
+    assert main(["study", "--out", str(tmp_path / "s"), "--scheduler", "foo", "--seeds", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rtctrl: config error: --scheduler: cannot connect") and "\n" not in err
 
 
 def _mutations(rng: random.Random, text: str):

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -341,6 +342,43 @@ def test_a_stop_signal_to_the_whole_group_stops_cleanly_and_keeps_the_recording(
     assert s["sidecar"]["ok"] and s["sidecar"]["restarts"] == 0
     rec = read_recording(mcap)                                 # complete: footer, every cycle
     assert len(rec.cycles) == s["cycles"] > 0
+
+
+def test_a_summary_that_cannot_be_written_keeps_the_safety_stop_and_leaves_no_half_file(tmp_path):
+    """Was (an independent test, 18 Dec): the summary was written in place after the run: a write that
+    failed (here the file-size limit, as a full disk) was a traceback, exit 1 instead of the safety stop's
+    3, the `safety stop` line never printed, and a 4096-byte half JSON left behind."""
+    import resource
+
+    summary = tmp_path / "s.json"
+    summary.write_text("the previous summary")
+    # the default controller (its estimator) and a divergence rule it cannot meet: a safety stop at once
+    sets = [s for s in STALL if s != CT] + ["loop.divergence_limit=1e-12", "loop.divergence_cycles=1"]
+    assembly.load_design(config.load(DEFAULT, sets))   # in the design cache now: the run writes no design
+    limit = 2000                                  # bytes: the summary is longer; nothing else is written
+    proc = subprocess.run(_cmd(DEFAULT, summary, sets=sets), cwd=ROOT, env=_env(), capture_output=True, text=True,
+                          timeout=120, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit)))
+    assert proc.returncode == 3, proc.stderr
+    assert "rtctrl: safety stop: estimator_diverged" in proc.stderr
+    assert f"rtctrl: cannot write the summary {summary}: File too large" in proc.stderr
+    assert summary.read_text() == "the previous summary"
+    assert [p.name for p in tmp_path.iterdir()] == ["s.json"]                     # no temporary left
+
+
+def test_a_record_path_that_is_a_device_is_refused_and_kept(tmp_path):
+    """Was (an independent test, 18 Dec): `--record` onto a device node that refused the writes
+    (a /dev/full twin) deleted the node after the failed start."""
+    node = tmp_path / "full"
+    try:
+        os.mknod(node, 0o600 | stat.S_IFCHR, os.makedev(1, 7))
+    except PermissionError:
+        pytest.skip("making a device node needs root")
+    proc = subprocess.run(_cmd(DEFAULT, tmp_path / "r.json", "--record", str(node), sets=STALL), cwd=ROOT,
+                          env=_env(), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip() == (f"rtctrl: config error: --record: {node} is not a regular file "
+                                   "(a device, a FIFO or a socket)")
+    assert stat.S_ISCHR(node.stat().st_mode) and "drives enabled" not in proc.stdout
 
 
 def test_a_full_disk_stops_only_the_recorder_and_the_run_exits_4(tmp_path):

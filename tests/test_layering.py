@@ -52,6 +52,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
                    "rtctrl.protocols", "rtctrl.lazy", "rtctrl.metrics", "rtctrl.budget",
                    "rtctrl.notify",                           # sd_notify: stdlib only
                    "rtctrl.stop_signals",                     # the stop signals, their mask: stdlib only
+                   "rtctrl.outfiles",                         # files written whole or not at all: stdlib only
                    "rtctrl.jit"),                             # numba kernels: imports numba only
     "model":      ("rtctrl.model.*",),
     "drivers":    ("drivers.*",),

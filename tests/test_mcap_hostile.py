@@ -154,7 +154,7 @@ def test_magic_magic_file_one_line(tmp_path):
     for cmd in ("stats", "plot"):
         _assert_one_line_exit_1(_cli(cmd, str(path)), str(path), "empty MCAP file")
     _assert_one_line_exit_1(_cli("recover", str(path)), "nothing recoverable")
-    assert not (tmp_path / "mm.recovered.mcap").exists() and not list(tmp_path.glob("*.part"))
+    assert not (tmp_path / "mm.recovered.mcap").exists() and not [p for p in tmp_path.iterdir() if p.suffix == ".part"]
 
 
 def test_short_files_with_magic_at_both_ends(tmp_path, base):
@@ -456,7 +456,7 @@ def test_fuzz_mutated_recordings_give_a_result_or_one_line(fuzz_bases, tmp_path)
             report = recover(src, out)
         except RecordingError as exc:
             assert "\n" not in str(exc), context
-            assert not out.exists() and not out.with_name(out.name + ".part").exists(), context
+            assert not out.exists() and not [p for p in out.parent.iterdir() if p.suffix == ".part"], context
             outcomes["recover error"] = outcomes.get("recover error", 0) + 1
         else:
             try:
@@ -488,3 +488,75 @@ def test_fuzz_through_the_command_line(fuzz_bases, tmp_path, capsys):
             assert code in (0, 1), (argv, err)
             if code == 1:
                 assert len(err.strip().splitlines()) == 1 and err.startswith("rtctrl: error: "), (argv, err)
+
+
+# ------------------------------------------------------------------ found by an independent test (18 Dec)
+def _footer(data: bytes) -> tuple[int, int]:
+    """(summary start, footer offset) of a complete MCAP file."""
+    footer = len(data) - len(MAGIC) - 29
+    return struct.unpack_from("<Q", data, footer + 9)[0], footer
+
+
+def test_a_damaged_chunk_index_is_refused_not_read_as_fewer_or_repeated_chunks(base, tmp_path):
+    """Was: an opcode or an offset changed in the summary's chunk index made `stats` and `plot` drop
+    half of the chunks, or read one twice, and exit 0 (the summary CRC was never checked)."""
+    data = base.read_bytes()
+    start, footer = _footer(data)
+    n = len(read_recording(base).cycles)
+    hits = 0
+    for off in range(start, footer, max(1, (footer - start) // 40)):
+        bad = bytearray(data)
+        bad[off] ^= 0x80
+        path = tmp_path / "bad.mcap"
+        path.write_bytes(bytes(bad))
+        try:
+            got = len(read_recording(path).cycles)
+        except RecordingError as exc:
+            assert "summary CRC mismatch" in str(exc) and "\n" not in str(exc), exc
+            hits += 1
+            continue
+        assert got == n, off                             # (a byte the CRC does not cover: the result stands)
+    assert hits >= 30
+
+
+def _bomb(path: Path, usize: int, compression: str, payload: bytes) -> None:
+    """A complete MCAP file of one chunk whose header announces ``usize`` uncompressed bytes."""
+    import zlib
+
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, DataEnd, Footer, Header
+
+    b = RecordBuilder()
+    Header(profile="", library="bomb").write(b)
+    Chunk(message_start_time=0, message_end_time=0, uncompressed_size=usize, uncompressed_crc=zlib.crc32(b""),
+          compression=compression, data=payload).write(b)
+    DataEnd(data_section_crc=0).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    path.write_bytes(MAGIC + b.end() + MAGIC)
+
+
+def test_decompression_bombs_are_refused_before_anything_is_allocated(tmp_path):
+    """Was: a 33 kB file whose chunk announced 1 GiB took 2.2 GB of memory in `stats`, an lz4 chunk
+    3.2 GB in `recover`, and a 8 kB zstd frame of 256 MiB of zeros kept `stats` busy for minutes."""
+    import zstandard
+
+    from rtctrl.recording.reader import MAX_CHUNK_BYTES
+
+    zeros = zstandard.ZstdCompressor().compress(b"\0" * (MAX_CHUNK_BYTES + 1))
+    cases = {"huge.mcap": (1 << 30, "zstd", zeros[:64], "announces 1073741824 uncompressed bytes"),
+             "zeros.mcap": (MAX_CHUNK_BYTES + 1, "zstd", zeros, f"more than {MAX_CHUNK_BYTES}"),
+             "lz4.mcap": (100, "lz4", b"\x04\x22\x4d\x18" + b"\0" * 32, "compressed with 'lz4'"),
+             "liar.mcap": (1000, "zstd", zstandard.ZstdCompressor().compress(b"\0" * 5000), "zstd frame of 5000")}
+    for name, (usize, compression, payload, word) in cases.items():
+        path = tmp_path / name
+        _bomb(path, usize, compression, payload)
+        t0 = time.perf_counter()
+        with pytest.raises(RecordingError, match=word):
+            read_recording(path)
+        assert time.perf_counter() - t0 < 30, name       # a bound against minutes, not a speed claim
+        report = None
+        try:
+            report = recover(path, tmp_path / f"{name}.out")
+        except RecordingError as exc:
+            assert "\n" not in str(exc)
+        assert report is None or report.total_messages == 0, name

@@ -237,3 +237,73 @@ def test_truncated_file_points_to_recover(recorded, tmp_path, capsys):
     assert main(["stats", str(cut)]) == 1
     err = capsys.readouterr().err.strip()
     assert "truncated" in err and "rtctrl recover" in err and "\n" not in err
+
+
+# --------------------------------------------------------------------------- outputs that must not destroy files
+def _rlimited(cmd: list[str], fsize: int) -> subprocess.CompletedProcess:
+    """``rtctrl <cmd>`` in a subprocess whose files may not grow past ``fsize`` bytes (RLIMIT_FSIZE:
+    a write beyond it fails with EFBIG, as on a full disk)."""
+    import resource
+
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    return subprocess.run([sys.executable, "-m", "rtctrl", *cmd], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=120, preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize)))
+
+
+def test_plot_never_replaces_its_recording_and_a_failed_write_keeps_the_old_image(recorded, tmp_path, capsys):
+    """Was (an independent test, 18 Dec): `plot rec.mcap --out rec.mcap`, and `plot rec.png` of a
+    recording named rec.png, replaced the recording by the PNG; a write that failed half-way left a
+    truncated PNG in place of the old one."""
+    path, _ = recorded
+    own = tmp_path / "rec.png"
+    own.write_bytes(path.read_bytes())
+    for argv in (["plot", str(own), "--out", str(own)], ["plot", str(own)]):
+        assert main(argv) == 1
+        err = capsys.readouterr().err.strip()
+        assert "would replace the recording" in err and "\n" not in err
+        assert own.read_bytes() == path.read_bytes()
+    old = tmp_path / "old.png"
+    old.write_bytes(b"the previous image")
+    p = _rlimited(["plot", str(path), "--out", str(old)], 20_000)
+    assert p.returncode == 1 and "cannot write" in p.stderr and "File too large" in p.stderr, p.stderr
+    assert old.read_bytes() == b"the previous image"
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["old.png", "rec.png"]       # no temporary left
+
+
+def test_recover_never_touches_its_input_a_device_or_an_existing_file_without_force(recorded, tmp_path, capsys):
+    """Was (an independent test, 18 Dec): recovering `rec.mcap.part` into `rec.mcap` deleted the input
+    (the fixed temporary name `<out>.part` was the input); `--out` onto a FIFO or a device node replaced it
+    by a regular file; `--out` onto another recording replaced it silently."""
+    path, recs = recorded
+    cut = path.read_bytes()[: path.stat().st_size * 2 // 3]
+    part = tmp_path / "rec.mcap.part"
+    part.write_bytes(cut)
+    assert main(["recover", str(part), "--out", str(tmp_path / "rec.mcap")]) == 0
+    assert part.read_bytes() == cut and (tmp_path / "rec.mcap").stat().st_size > 0
+    other = tmp_path / "other.mcap"
+    other.write_bytes(path.read_bytes())
+    assert main(["recover", str(part), "--out", str(other)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "exists: not replaced (--force replaces it)" in err and "\n" not in err
+    assert other.read_bytes() == path.read_bytes()
+    assert main(["recover", str(part), "--out", str(other), "--force"]) == 0
+    assert len(read_metadata(other)["rtctrl.recovery"]) > 0
+    fifo = tmp_path / "out.fifo"
+    os.mkfifo(fifo)
+    assert main(["recover", str(part), "--out", str(fifo), "--force"]) == 1
+    assert "not a regular file" in capsys.readouterr().err
+    assert Path(fifo).is_fifo()
+    assert not [q for q in tmp_path.iterdir() if q.name.endswith((".part", ".tmp")) and q != part]
+
+
+def test_stats_json_is_valid_json_when_a_statistic_is_not_a_number(tmp_path, capsys):
+    """Was (an independent test): cycles without a lateness made `stats --json` print NaN, which no
+    JSON parser takes."""
+    recs = synthetic_records(50, seed=3)
+    recs["lateness"] = np.nan
+    path = tmp_path / "nan.mcap"
+    record_file(path, recs)
+    assert main(["stats", str(path), "--json"]) == 0
+    out = capsys.readouterr().out
+    s = json.loads(out, parse_constant=lambda c: pytest.fail(f"{c} in the JSON output"))
+    assert s["deadline"]["cycles"] == 50 and None in s["deadline"].values()   # the NaN statistics, as null

@@ -89,7 +89,7 @@ def test_truncated_anywhere_recovers_every_complete_chunk(intact, tmp_path):
         cut = tmp_path / "cut.mcap"
         cut.write_bytes(data[:off])
         out = tmp_path / "cut.recovered.mcap"
-        report = recover(cut, out)
+        report = recover(cut, out, replace=True)
         msgs, meta = _check_valid(out, every=50)
         expected = sum(n for e, n in chunks if e <= off)
         assert len(msgs) == expected == report.total_messages, off

@@ -239,7 +239,7 @@ def _on_disk_cycles(path, tmp_path) -> list[int]:
     snap = tmp_path / "snap.mcap"
     shutil.copyfile(path, snap)
     out = tmp_path / "snap.recovered.mcap"
-    recover(snap, out)
+    recover(snap, out, replace=True)
     _, _, _, items, _ = _read_all(out)
     return [d["cycle"] for t, _, d in items if t == CYCLE_TOPIC]
 

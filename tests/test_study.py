@@ -244,3 +244,42 @@ def test_cli_study_on_a_dask_cli_cluster(dask_cli_cluster, short_config, tmp_pat
     assert (res.mode, res.executed, res.failed) == ("scheduler", 2, 1)
     assert [r["status"] for r in res.rows] == ["ok", "failed"]
     assert "injected failure" in res.rows[1]["error"]
+
+
+def test_a_damaged_cache_entry_is_run_again_and_an_unwritable_one_is_one_line(tmp_path):
+    """Was (an independent test, 18 Dec): a truncated, foreign or inconsistent entry was a traceback
+    (BadZipFile, KeyError, TypeError; a wrong shape later, in the metrics), not a run again; an entry path
+    that is a folder was an IsADirectoryError traceback."""
+    import zipfile
+
+    from rtctrl.errors import OutputError
+
+    store = RunCache(tmp_path / "c")
+    k = 30
+    run = RunData(p=np.zeros((k, 2)), r=np.ones((k, 2)), u=np.full((k, 4), 0.5), cycle=np.arange(k),
+                  reason="completed", safety_text="", wall=0.1)
+    path = store.put("good", run)
+    got = store.get("good")
+    assert got is not None and got.cached and np.array_equal(got.u, run.u) and got.reason == "completed"
+    data = path.read_bytes()
+
+    def entry(header: object, **arrays: np.ndarray) -> bytes:
+        one = tmp_path / "one.npz"
+        fields = {"p": run.p, "r": run.r, "u": run.u, "cycle": run.cycle, **arrays}
+        np.savez(one, header=np.array(json.dumps(header)), **fields)
+        return one.read_bytes()
+
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0xFF
+    damaged = {"truncated": data[: len(data) // 2], "zip header and junk": b"PK\x03\x04" + b"\x00" * 64,
+               "one byte flipped": bytes(flipped), "no reason": entry({"safety_text": "", "wall": 0.1}),
+               "header a list": entry([1, 2]), "p of the wrong shape": entry(
+                   {"reason": "completed", "safety_text": "", "wall": 0.1}, p=np.zeros((k - 1, 2)))}
+    assert zipfile.is_zipfile(tmp_path / "one.npz")
+    for what, blob in damaged.items():
+        path.write_bytes(blob)
+        assert store.get("good") is None, what
+    (tmp_path / "c" / "run-dir.npz").mkdir()
+    with pytest.raises(OutputError, match="cannot write .*run-dir.npz"):
+        store.put("dir", run)
+    assert not [q for q in (tmp_path / "c").iterdir() if q.suffix == ".tmp"]

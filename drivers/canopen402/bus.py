@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from rtctrl.errors import BusConfigError
+from rtctrl.errors import BusConfigError, ConfigError
 
 if TYPE_CHECKING:
     from drivers.settings import DrivesConfig
@@ -81,3 +81,23 @@ def check_config(settings: DrivesConfig, period: float) -> BusBudget | None:
                           ob.pdo_struct(ob.TPDO1_MAPPING).size, d.heartbeat_producer)
     check_budget(budget, d.bus_load_max)
     return budget
+
+
+def check_cob_ids(settings: DrivesConfig) -> None:
+    """The SYNC's COB-ID (``drives.sync_cob_id``) must be no identifier the configured nodes use in the
+    predefined connection set (NMT, EMCY, PDOs, SDO, heartbeat): on a real bus a SYNC of node 1's TPDO1
+    identifier (0x181) would be read as node 1's feedback. Raises :class:`ConfigError` naming the key
+    (canopen402 only)."""
+    if settings.backend != "canopen402":
+        return
+    from drivers.canopen402 import protocol as pr
+
+    bases = {"EMCY": pr.COB_EMCY, "TPDO1": pr.COB_TPDO1, "RPDO1": pr.COB_RPDO1, "TPDO2": pr.COB_TPDO2,
+             "RPDO2": pr.COB_RPDO2, "SDO response": pr.COB_SDO_TX, "SDO request": pr.COB_SDO_RX,
+             "heartbeat": pr.COB_HEARTBEAT}
+    sync = settings.sync_cob_id
+    for node in settings.node_ids:
+        for name, base in bases.items():
+            if sync == base + node:
+                raise ConfigError("drives.sync_cob_id", f"0x{sync:03X} is the {name} identifier of node {node} "
+                                  f"(0x{base:03X} + node): give the SYNC an identifier of its own")

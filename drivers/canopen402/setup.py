@@ -114,11 +114,11 @@ def configure_drives(bus: can.BusABC, settings: DrivesConfig, *, period: float, 
             network.add_node(node)
             nodes[nid] = node
             node.nmt.send_command(pr.NMT_RESET_COMMUNICATION)     # -> boot-up
-        _wait_all(booted, settings, "a boot-up after NMT reset communication")
+        _wait_all(booted, settings, "boot-up after NMT reset communication")
         for nid, node in nodes.items():
             setup_node(node, nid, settings, period=period, max_torque_permille=max_torque_permille)
         network.nmt.send_command(pr.NMT_START)                    # all nodes
-        _wait_all(started, settings, "an operational heartbeat after NMT start")
+        _wait_all(started, settings, "operational heartbeat after NMT start")
     except canopen.SdoCommunicationError as exc:
         raise DriveTimeoutError(f"SDO configuration failed: {exc} (drives.sdo_timeout={settings.sdo_timeout:g} s)"
                                 ) from None

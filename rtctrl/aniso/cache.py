@@ -10,7 +10,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +17,7 @@ import numpy as np
 
 from rtctrl.aniso.settings import AUTO
 from rtctrl.errors import DesignError
+from rtctrl.outfiles import replace_atomically
 
 
 class CacheError(DesignError):
@@ -68,16 +68,8 @@ def save(cache_dir: str | Path, key: str, arrays: dict[str, np.ndarray], meta: d
     meta = dict(meta, key=key, arrays={k: list(np.shape(v)) for k, v in arrays.items()})
     try:
         npz.parent.mkdir(parents=True, exist_ok=True)
-        for target, write in ((npz, lambda f: np.savez(f, allow_pickle=True, **arrays)),
-                              (js, lambda f: f.write(json.dumps(meta, indent=1, sort_keys=True).encode()))):
-            fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
-            try:
-                with os.fdopen(fd, "wb") as f:
-                    write(f)
-                os.replace(tmp, target)
-            except BaseException:
-                Path(tmp).unlink(missing_ok=True)
-                raise
+        replace_atomically(npz, lambda f: np.savez(f, allow_pickle=True, **arrays))
+        replace_atomically(js, lambda f: f.write(json.dumps(meta, indent=1, sort_keys=True).encode()))
     except OSError as exc:
         raise CacheError(f"cannot write the design cache in {npz.parent}: {exc}") from None
     return npz

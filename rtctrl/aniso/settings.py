@@ -23,15 +23,17 @@ class DesignConfig:
         (0.0, 0.0, 0.0, 0.0), unit="m, m, m/s, m/s",
         doc="state x* = [px, py, vx, vy] at which the SDC model is frozen (default: workspace centre, at rest)")
     a: float | str = setting(
-        AUTO, unit="nat/step", ge=0, choices=(AUTO,),
+        AUTO, unit="nat/step", ge=0, le=100, choices=(AUTO,),
         doc="anisotropy level of the H_a designs (mean anisotropy per time step of the disturbance); "
             "a = 0 is H2 (the ha design is then the H2 one) and H-inf a -> inf; auto = the mean "
             "anisotropy of the configured disturbance model (its normalised shaping filter; 0 for "
             "white noise of equal channel variances), see docs/study.md; not with disturbance.model "
-            "worst_case, whose level is this key")
-    w_e: float = setting(1.0, unit="1", doc="weight W_e on the position error in z = [W_e (p - r); W_u u]", gt=0)
+            "worst_case, whose level is this key; at most 100 (beyond it the H_a design is the H-inf one "
+            "to round-off: use the hinf kinds)")
+    w_e: float = setting(1.0, unit="1", doc="weight W_e on the position error in z = [W_e (p - r); W_u u]",
+                         ge=1e-9, le=1e9)
     w_u: float = setting(1.0e-2, unit="m/(N m)", doc="weight W_u on the torques in z = [W_e (p - r); W_u u]",
-                         gt=0)
+                         ge=1e-9, le=1e9)
     discretisation: str = setting("zoh", doc="discretisation of the frozen SDC model", choices=("zoh", "euler"))
     estimated: str = setting(
         "state", doc="estimator error e: state = x - x^ weighted by 1/(Kalman error std) per component "

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rtctrl.errors import ConfigError
@@ -24,9 +23,9 @@ if TYPE_CHECKING:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from rtctrl.commands.plot import dpi_value
+    from rtctrl.commands.options import dpi_value, output_folder
 
-    p.add_argument("--out", metavar="DIR", required=True, help="output folder (created if missing)")
+    p.add_argument("--out", metavar="DIR", type=output_folder, required=True, help="output folder (created if missing)")
     p.add_argument("--kinds", metavar="K1,K2", default=None,
                    help="comma-separated controller kinds (default: all seven of the paper)")
     p.add_argument("--duration", type=float, default=None,
@@ -61,11 +60,10 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     from rtctrl.assembly import load_design
     from rtctrl.compare.runner import MISMATCH, run_comparison, tradeoff, with_mismatch, write_outputs
     from rtctrl.compare.table import markdown
+    from rtctrl.outfiles import output_errors
 
     kinds = _kinds(args.kinds)
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError("--out", f"{out} exists and is not a folder")
+    out = args.out                     # a folder, or none yet (options.output_folder)
     if args.duration is not None and not args.duration > 0:
         raise ConfigError("--duration", f"must be > 0, got {args.duration:g}")
     ccfg = with_mismatch(cfg, MISMATCH if args.plant == "mismatch" else None)
@@ -77,14 +75,16 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         res = tune(ccfg, design, duration=args.duration,
                    log=None if args.no_progress else (lambda s: print(s, file=sys.stderr)))
         ccfg = with_tuned(ccfg, res.q_yr, res.q_u)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "tuned.yaml").write_text(res.yaml_snippet())
+        with output_errors(out):
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "tuned.yaml").write_text(res.yaml_snippet())
         info["tuning"] = {"criterion": res.criterion, "q_yr": res.q_yr, "q_u": res.q_u, "seed": res.seed,
                           "baseline": res.baseline, "evaluations": res.evaluations}
         print(res.yaml_snippet())
     runs = run_comparison(ccfg, kinds, design=design, duration=args.duration, progress=not args.no_progress)
     sweep = tradeoff(ccfg, design, duration=args.duration, progress=not args.no_progress) if args.tradeoff else None
-    paths = write_outputs(out, ccfg, runs, sweep=sweep, extra_info=info, dpi=args.dpi)
+    with output_errors(out):
+        paths = write_outputs(out, ccfg, runs, sweep=sweep, extra_info=info, dpi=args.dpi)
     print(markdown({r.kind: r.metrics for r in runs}, phases=("all",)))
     print(f"wrote {len(paths)} files to {out}/: " + ", ".join(p.name for p in paths))
     stopped = [r for r in runs if r.reason == "safety"]

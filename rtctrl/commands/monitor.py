@@ -25,6 +25,8 @@ if TYPE_CHECKING:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from rtctrl.commands.options import count, seconds
+
     p.add_argument("--name", default=None, help="robot name or '*' for every robot (default: telemetry.name)")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="daemon endpoint to connect to (repeatable; default: the config's telemetry.listen)")
@@ -32,11 +34,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="zenoh JSON5 config of this subscriber (e.g. with transport.auth.usrpwd credentials)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--once", action="store_true", help="print one view once data arrived, then exit")
-    mode.add_argument("--duration", type=float, default=None, metavar="S", help="run S seconds, then exit")
-    p.add_argument("--timeout", type=float, default=10.0, metavar="S",
+    mode.add_argument("--duration", type=seconds, default=None, metavar="S", help="run S seconds, then exit")
+    p.add_argument("--timeout", type=seconds, default=10.0, metavar="S",
                    help="--once: give up after S seconds without data (exit 1)")
-    p.add_argument("--interval", type=float, default=0.5, metavar="S", help="refresh period of the view")
-    p.add_argument("--expect", type=int, default=1, metavar="N",
+    p.add_argument("--interval", type=seconds, default=0.5, metavar="S", help="refresh period of the view")
+    p.add_argument("--expect", type=count, default=1, metavar="N",
                    help="--once: wait for N robots (useful with --name '*')")
     p.add_argument("--json", action="store_true", help="print the snapshot as JSON")
 

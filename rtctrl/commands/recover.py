@@ -17,12 +17,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("file", metavar="FILE", help="the MCAP recording to recover")
     p.add_argument("--out", "-o", metavar="PATH", default=None,
                    help="where to write the recovered file (default: FILE.recovered.mcap next to FILE)")
+    p.add_argument("--force", action="store_true", help="replace the output file when it exists")
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
     from rtctrl.recording.recover import recover
 
-    report = recover(args.file, args.out, compression=cfg.recording.compression)
+    report = recover(args.file, args.out, compression=cfg.recording.compression, replace=args.force)
     print(report.line())
     for line in report.details():  # what was left out or rebuilt, one line each
         print(line)

@@ -34,8 +34,9 @@ Stopping and exit codes:
   ``rtctrl: error: ...`` (printed by :mod:`rtctrl.cli`); exit 1.
 * the run ended (completed or stopped) but lost data or its remote stop path on the
   way (the recorder failed, e.g. a full disk; a sidecar died and was restarted; records
-  were dropped; the zenoh or the Foxglove part failed): one line ``rtctrl: run ended with data_lost ...``
-  on stderr; exit 4. A safety stop keeps exit 3.
+  were dropped; the zenoh or the Foxglove part failed; the ``--summary-json`` file could not be written:
+  nothing of it is left): one line ``rtctrl: run ended with data_lost ...`` (``rtctrl: cannot write the
+  summary ...``) on stderr; exit 4. A safety stop keeps exit 3.
 
 With the command plane (``telemetry.commands: true``) the start is the same
 (drives enabled, trajectory running), but the loop ends only at ``stop`` or a
@@ -82,12 +83,14 @@ EXIT_LOST = 4
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The daemon's options (besides --config / --set)."""
+    from rtctrl.commands.options import output_file
+
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="run this many seconds (default: loop.duration, else until the trajectory ends)")
     p.add_argument("--record", type=Path, default=None, metavar="FILE",
                    help="record every cycle to this MCAP file (in the sidecar; default when "
                         "recording.enabled: a timestamped file in recording.folder)")
-    p.add_argument("--summary-json", type=Path, default=None, metavar="FILE",
+    p.add_argument("--summary-json", type=output_file, default=None, metavar="FILE",
                    help="write the run summary (statistics, tracking, final drive states, events) as JSON")
 
 
@@ -173,11 +176,14 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         notifier.status(f"{_REASON[result.reason].lower()} after {summary['cycles']} cycles, {st['misses']} "
                         f"deadline misses, {st['skipped']} skipped")
         notifier.shutdown()
-    if args.summary_json is not None:
-        args.summary_json.write_text(json.dumps(summary, indent=1, default=str))
+    unwritten = "" if args.summary_json is None else _write_summary(args.summary_json, summary)
+    if unwritten:
+        print(f"rtctrl: {unwritten}", file=sys.stderr)
     if result.reason == "safety":
         print(f"rtctrl: safety stop: {result.safety_text}", file=sys.stderr)
         return EXIT_SAFETY
+    if unwritten:
+        return EXIT_LOST
     if side is not None and not side.get("ok", True):
         what = [name for name in ("data_lost", "telemetry_lost", "stop_path_lost") if side.get(name)]
         failures = "; ".join(f"{part}: {why}" for part, why in side.get("failures", {}).items())
@@ -186,6 +192,19 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
               file=sys.stderr)
         return EXIT_LOST
     return 0
+
+
+def _write_summary(path: Path, summary: dict[str, Any]) -> str:
+    """Write the run's summary to ``path`` whole or not at all (:func:`rtctrl.outfiles.replace_atomically`).
+    '' when written, else the one line saying why not (the run's exit code keeps its meaning)."""
+    from rtctrl.outfiles import replace_atomically
+
+    text = json.dumps(summary, indent=1, default=str).encode()
+    try:
+        replace_atomically(path, lambda f: f.write(text))
+    except OSError as exc:
+        return f"cannot write the summary {path}: {exc.strerror or exc}"
+    return ""
 
 
 def _notifier(cfg: Config) -> Notifier | None:
@@ -217,10 +236,14 @@ def _start_sidecar(args: argparse.Namespace, cfg: Config, controller: Controller
         return None, None
     from rtctrl.errors import ConfigError
     from rtctrl.recording import host_info, recording_path
+    from rtctrl.recording.rotation import not_a_regular_file
     from rtctrl.telemetry.sidecar import Sidecar
 
     path = recording_path(cfg.recording, args.record) if record else None
     if path is not None:
+        problem = not_a_regular_file(path) if args.record is not None else ""   # (a timestamped name is new)
+        if problem:
+            raise ConfigError("--record", f"{path} {problem}")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

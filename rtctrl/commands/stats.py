@@ -92,10 +92,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     (never ``cfg``'s: the report describes the recorded run)."""
     from rtctrl.config import Config
     from rtctrl.recording import read_recording, recording_stats
+    from rtctrl.recording.codec import json_safe
 
     s = recording_stats(read_recording(args.file), Config().to_dict())
     if args.json:
-        print(json.dumps(s, indent=1))
+        print(json.dumps(json_safe(s), indent=1, allow_nan=False))   # valid JSON: a NaN statistic is null
     else:
         print(format_stats(s))
     return 0
+

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 from rtctrl.errors import ConfigError
@@ -26,7 +25,9 @@ if TYPE_CHECKING:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", metavar="DIR", required=True, help="output folder (created if missing)")
+    from rtctrl.commands.options import output_folder
+
+    p.add_argument("--out", metavar="DIR", type=output_folder, required=True, help="output folder (created if missing)")
     p.add_argument("--kinds", metavar="K1,K2", default="mpc,mpc_ha_reference",
                    help="comma-separated controller kinds (default: mpc,mpc_ha_reference)")
     p.add_argument("--disturbances", metavar="D1,D2", default="white,ar:0.9/0,ar:0.9",
@@ -38,7 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="LocalCluster worker processes (default: one per core; 0 = run in this process)")
     p.add_argument("--scheduler", metavar="ADDRESS", default=None,
                    help="an existing Dask scheduler, e.g. tcp://127.0.0.1:8786 (no LocalCluster)")
-    p.add_argument("--cache", metavar="DIR", default=None, help="run cache folder (default: OUT/cache)")
+    p.add_argument("--cache", metavar="DIR", type=output_folder, default=None,
+                   help="run cache folder (default: OUT/cache)")
     p.add_argument("--plant", choices=("mismatch", "config"), default="mismatch",
                    help="mismatch (default): the comparison's model mismatch; config: the plant section as configured")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (default: one on a terminal)")
@@ -100,6 +102,7 @@ def _grid(args: argparse.Namespace) -> Grid:
 def run(args: argparse.Namespace, cfg: Config) -> int:
     from rtctrl.compare.runner import MISMATCH, with_mismatch
     from rtctrl.control.settings import KINDS
+    from rtctrl.outfiles import output_errors
     from rtctrl.study.outputs import write_outputs
     from rtctrl.study.runner import run_study
 
@@ -115,13 +118,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         raise ConfigError("--workers", f"must be >= 0, got {args.workers}")
     if args.workers == 0 and args.scheduler:
         raise ConfigError("--workers", "0 (this process) and --scheduler exclude each other")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError("--out", f"{out} exists and is not a folder")
+    out = args.out                     # a folder, or none yet (options.output_folder)
     scfg = with_mismatch(cfg, MISMATCH if args.plant == "mismatch" else None)
     res = run_study(scfg, kinds, disturbances, args.seeds, args.cache or out / "cache", workers=args.workers,
                     scheduler=args.scheduler, progress=False if args.no_progress else None, grid=grid)
-    paths = write_outputs(out, res)
+    with output_errors(out):
+        paths = write_outputs(out, res)
     sims = res.executed + res.from_cache + res.failed
     print(f"study: {len(res.rows)} runs, {sims} simulations with the twins: {res.executed} executed on "
           f"{res.mode} ({res.workers} worker(s), {res.wall:.1f} s), {res.from_cache} from the cache, "

@@ -27,7 +27,8 @@ class TrajectoryConfig:
     kind: str = setting("sine_s", unit="", doc="reference shape: sine_s (smooth) or arcs_s (two 270 deg arcs)",
                         choices=TRAJECTORY_KINDS)
     t_start: float = setting(1.0, unit="s", doc="motion start time (robot at rest before)", ge=0, le=3600)
-    duration: float = setting(5.0, unit="s", doc="motion duration T of the time law", gt=0, le=3600)
+    duration: float = setting(5.0, unit="s", doc="motion duration T of the time law (>= 1 ms: its accelerations "
+                            "scale with 1/T^2)", ge=1e-3, le=3600)
     t_end: float = setting(7.0, unit="s", doc="end of the trajectory (robot at rest after t_start + duration); "
                            "the controllers tabulate the reference up to it", gt=0, le=3600)
     amp_x: float = setting(0.05, unit="m", doc="sine_s: lateral amplitude A_x", ge=0)
@@ -86,7 +87,8 @@ class DisturbanceConfig:
     sigma_w: tuple[float, ...] = setting((1.0, 1.0, 1.0, 1.0), unit="1",
                                          doc="std of each channel (a_x, a_y, y_x, y_y) of the white model, "
                                              "in units of sigma_a / sigma_y; sets the power P = sum(sigma_w^2) "
-                                             "of every model", gt=0)
+                                             "of every model; at most 1e6, and within a factor 1e6 of each other "
+                                             "(a wider spread makes the model numerically singular)", gt=0, le=1e6)
     ss_A: tuple[float, ...] = setting((), unit="1", doc="model statespace: A (n x n, row-major), Schur stable")
     ss_B: tuple[float, ...] = setting((), unit="1", doc="model statespace: B (n x 4, row-major)")
     ss_C: tuple[float, ...] = setting((), unit="1", doc="model statespace: C (4 x n, row-major)")
@@ -125,6 +127,8 @@ class DisturbanceConfig:
                 raise ConfigError(key, f"must have 2 elements (x, y) or none, got {len(getattr(self, key))}")
         if len(self.sigma_w) != N_CHANNELS:
             raise ConfigError("sigma_w", f"must have {N_CHANNELS} elements, got {len(self.sigma_w)}")
+        if min(self.sigma_w) < 1e-6 * max(self.sigma_w):
+            raise ConfigError("sigma_w", f"channels must be within a factor 1e6 of each other, got {self.sigma_w}")
         if base == "statespace":
             statespace_order(self)
 

@@ -16,6 +16,7 @@ is the inverse (``null`` -> NaN).
 from __future__ import annotations
 
 import json
+import math
 from typing import Any, Sequence
 
 import numpy as np
@@ -100,6 +101,20 @@ def encode_cycle(rec: np.void) -> bytes:
 def cycle_to_json(rec: np.void) -> dict[str, Any]:
     """The cycle message as a JSON-ready dict (same content as :func:`encode_cycle`)."""
     return json.loads(encode_cycle(rec))
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` as plain JSON values: numpy arrays and scalars as lists and numbers, every non-finite
+    float (a statistic of no samples) as None, so that ``json.dumps(..., allow_nan=False)`` takes it."""
+    if isinstance(obj, (np.ndarray, np.generic)):
+        return json_safe(obj.tolist())
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
 
 
 def records_from_json(messages: Sequence[Any]) -> np.ndarray:

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from rtctrl.errors import RecordingError
+from rtctrl.outfiles import replace_atomically
 from rtctrl.recording.reader import Recording
 
 
@@ -73,9 +74,11 @@ def plot_recording(rec: Recording, out: str | Path, *, dpi: int = 110) -> Path:
     fig.tight_layout()
     path = Path(out)
     try:
-        fig.savefig(path, dpi=dpi, format="png")
+        replace_atomically(path, lambda f: fig.savefig(f, dpi=dpi, format="png"))   # an old PNG stays whole
     except OSError as exc:
         raise RecordingError(f"cannot write {path}: {exc.strerror or exc}") from None
+    except (ValueError, OverflowError) as exc:   # matplotlib's ticks of absurd values (a torque of 1e308)
+        raise RecordingError(f"cannot draw {rec.path}: {' '.join(str(exc).split())}") from None
     finally:
         plt.close(fig)
     return path

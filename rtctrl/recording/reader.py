@@ -4,7 +4,11 @@ Hostile input is expected: a file that is missing, not a regular file, not
 MCAP, truncated, damaged anywhere (torn records, bad CRCs, garbage in the
 summary, undecodable JSON) or an MCAP file written by another tool is
 answered with one :class:`~rtctrl.errors.RecordingError` line, never another
-exception. Chunk CRCs are checked.
+exception. Chunk CRCs are checked, and the summary's CRC (a damaged chunk index would
+otherwise drop or repeat whole chunks unnoticed). Before any chunk is decompressed, every
+chunk header of the data section is checked: at most :data:`MAX_CHUNK_BYTES` uncompressed,
+and compressed as rtctrl writes (zstd or none), so that a small hostile file cannot make the
+reader allocate gigabytes (a decompression bomb).
 """
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ import json
 import os
 import stat
 import struct
+import zlib
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +36,14 @@ MAGIC = struct.pack("<8B", 137, 77, 67, 65, 80, 48, 13, 10)
 #: Footer record: opcode 0x02, length 20 (summary start, summary offset start, summary CRC).
 _FOOTER_HEAD = struct.pack("<BQ", 0x02, 20)
 _FOOTER_RECORD = len(_FOOTER_HEAD) + 20
+#: No chunk of an rtctrl recording holds more uncompressed bytes (``recording.chunk_size`` <= 16 MiB, and a
+#: chunk closes at the first message past it): a larger one is refused before it is decompressed.
+MAX_CHUNK_BYTES = 32 << 20
+#: Chunk compressions rtctrl writes (``recording.compression``: zstd | none).
+CHUNK_COMPRESSIONS = ("zstd", "")
+_RECORD_HEAD = struct.Struct("<BQ")
+_CHUNK_HEAD = struct.Struct("<QQQII")         # start, end time, uncompressed size, CRC, compression length
+_OP_CHUNK, _OP_DATA_END = 0x06, 0x0F
 #: Prefix of every rtctrl metadata record name; those values are JSON text (writer.encode_metadata).
 RTCTRL_METADATA = "rtctrl."
 
@@ -78,18 +91,79 @@ def open_mcap(path: str | Path) -> IO[bytes]:
 
 
 def _complete(f: IO[bytes], p: Path) -> None:
-    """Check that the file ends in a footer record and the closing magic (the writer closed it)."""
+    """Check that the file ends in a footer record and the closing magic (the writer closed it), that
+    the summary matches its CRC, and that no chunk is larger or compressed otherwise than rtctrl writes."""
     f.seek(0, 2)
     size = f.tell()
     if size <= 2 * len(MAGIC):
         raise RecordingError(f"{p}: empty MCAP file ({size} bytes: no records)")
-    f.seek(max(size - len(MAGIC) - _FOOTER_RECORD, 0))
+    footer = max(size - len(MAGIC) - _FOOTER_RECORD, 0)
+    f.seek(footer)
     tail = f.read(len(MAGIC) + _FOOTER_RECORD)
     if (size < 2 * len(MAGIC) + _FOOTER_RECORD or not tail.endswith(MAGIC)
             or not tail.startswith(_FOOTER_HEAD)):
         raise RecordingError(f"{p}: truncated MCAP file (no footer; writer killed?) - "
                              f"run `rtctrl recover {p}`")
+    summary_start, _offsets, crc = struct.unpack_from("<QQI", tail, len(_FOOTER_HEAD))
+    try:
+        if summary_start:
+            _check_summary(f, p, summary_start, footer, crc)
+        _check_chunks(f, p, summary_start or footer)
+    except RecordingError:
+        raise
+    except DAMAGE as exc:                             # a header cut short, a zstd frame header torn
+        raise _damaged(p, f"data section: {one_line(exc)}") from None
     f.seek(0)
+
+
+def _damaged(p: Path, what: str) -> RecordingError:
+    return RecordingError(f"{p}: damaged MCAP file ({what}) - `rtctrl recover {p}` keeps what is readable")
+
+
+def _check_summary(f: IO[bytes], p: Path, start: int, footer: int, crc: int) -> None:
+    """The summary section's CRC: over its bytes and the footer's fields before the CRC (MCAP spec);
+    0 = not computed by the writer."""
+    end = footer + len(_FOOTER_HEAD) + 16
+    if not len(MAGIC) <= start <= footer:
+        raise _damaged(p, f"summary start {start} outside the file")
+    if crc == 0:
+        return
+    f.seek(start)
+    value, left = 0, end - start
+    while left > 0:                                   # in blocks: a start damaged to 8 reads the whole file
+        block = f.read(min(left, 1 << 20))
+        if not block:
+            break
+        value, left = zlib.crc32(block, value), left - len(block)
+    if value != crc:
+        raise _damaged(p, "summary CRC mismatch: its chunk index cannot be trusted")
+
+
+def _check_chunks(f: IO[bytes], p: Path, end: int) -> None:
+    """Walk the data section's record headers (seeking over their bodies) up to ``end``: every chunk at
+    most :data:`MAX_CHUNK_BYTES` uncompressed, compressed with one of :data:`CHUNK_COMPRESSIONS`, its
+    zstd frame announcing no other size. A torn or overlong record is the mcap reader's to report."""
+    pos = len(MAGIC)
+    while pos + _RECORD_HEAD.size <= end:
+        f.seek(pos)
+        opcode, length = _RECORD_HEAD.unpack(f.read(_RECORD_HEAD.size))
+        if opcode == _OP_DATA_END:
+            return
+        if opcode == _OP_CHUNK and length >= _CHUNK_HEAD.size:
+            _t0, _t1, usize, _crc, clen = _CHUNK_HEAD.unpack(f.read(_CHUNK_HEAD.size))
+            compression = f.read(min(clen, 16)).decode("utf-8", "replace")
+            if usize > MAX_CHUNK_BYTES:
+                raise _damaged(p, f"a chunk at byte {pos} announces {usize} uncompressed bytes, more than "
+                                  f"{MAX_CHUNK_BYTES} (no rtctrl chunk is that large)")
+            if clen > 16 or compression not in CHUNK_COMPRESSIONS:
+                raise _damaged(p, f"a chunk at byte {pos} is compressed with {compression!r}, not as rtctrl "
+                                  f"writes ({' or '.join(c or 'none' for c in CHUNK_COMPRESSIONS)})")
+            if compression == "zstd":
+                f.seek(8, 1)                                  # the data's length
+                size = zstandard.frame_content_size(f.read(18))
+                if size not in (-1, usize):
+                    raise _damaged(p, f"a chunk at byte {pos} holds a zstd frame of {size} bytes, not {usize}")
+        pos += _RECORD_HEAD.size + length
 
 
 @contextmanager

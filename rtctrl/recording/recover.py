@@ -36,6 +36,7 @@ import json
 import os
 import re
 import struct
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -54,8 +55,9 @@ from rtctrl.loop.stats import DeadlineStats
 from rtctrl.record import CYCLE_DTYPE
 from rtctrl.recording.analysis import histogram_params
 from rtctrl.recording.codec import records_from_json
-from rtctrl.recording.reader import (DAMAGE, MAGIC, RTCTRL_METADATA, decode_json, decode_metadata_record, one_line,
-                                     open_mcap)
+from rtctrl.recording.reader import (DAMAGE, MAGIC, MAX_CHUNK_BYTES, RTCTRL_METADATA, decode_json,
+                                     decode_metadata_record, one_line, open_mcap)
+from rtctrl.recording.rotation import not_a_regular_file
 from rtctrl.recording.schemas import (CHANNELS, CYCLE_TOPIC, EVENTS_TOPIC, MESSAGE_ENCODING, SCHEMA_ENCODING,
                                       STATUS_TOPIC)
 from rtctrl.recording.writer import LIBRARY, PROFILE, encode_metadata
@@ -67,7 +69,9 @@ _KNOWN_OPCODES = {int(op) for op in Opcode}
 _MAX_RECORD = 1 << 30
 #: Chunk fields before its data: start and end time, uncompressed size, CRC, compression length, data length.
 _CHUNK_FIXED = 8 + 8 + 8 + 4 + 4 + 8
-_COMPRESSIONS = {"", "none", "zstd", "lz4"}
+#: what a chunk of an rtctrl recording may be compressed with (no lz4: its frames need not say their size,
+#: so a small hostile chunk could decompress to gigabytes)
+_COMPRESSIONS = {"", "none", "zstd"}
 #: Records the scan can resume at after damage: each verifiable on its own.
 _SYNC = re.compile(b"[%s]" % bytes([Opcode.CHUNK, Opcode.METADATA, Opcode.DATA_END]))
 _SYNC_WINDOW = 1 << 22
@@ -338,7 +342,7 @@ def _chunk_records(body: bytes) -> list[Any]:
         raise _CorruptRecord("chunk data length does not match its record length")
     if chunk.compression not in _COMPRESSIONS:
         raise _CorruptRecord(f"unknown chunk compression {chunk.compression[:20]!r}")
-    if chunk.uncompressed_size > _MAX_RECORD:
+    if chunk.uncompressed_size > MAX_CHUNK_BYTES:
         raise _CorruptRecord(f"chunk announces {chunk.uncompressed_size} uncompressed bytes")
     if chunk.compression == "zstd":  # the frame's own size, before anything is allocated for it
         size = zstandard.frame_content_size(chunk.data)
@@ -387,7 +391,7 @@ def _intact_at(f: IO[bytes], q: int, size: int) -> bool:
         if len(fixed) < _CHUNK_FIXED - 8:
             return False
         t0, t1, usize, crc, clen = struct.unpack("<QQQII", fixed)
-        if t1 < t0 or crc == 0 or usize > _MAX_RECORD or clen > 8:
+        if t1 < t0 or crc == 0 or usize > MAX_CHUNK_BYTES or clen > 8:
             return False
         f.seek(q + _RECORD_HEADER.size)
     body = f.read(length)
@@ -434,12 +438,14 @@ def default_output(path: str | Path) -> Path:
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 
 
-def recover(path: str | Path, out: str | Path | None = None, *, compression: str = "zstd") -> RecoveryReport:
-    """Rewrite the readable part of ``path`` as a complete MCAP file ``out`` (default :func:`default_output`).
+def recover(path: str | Path, out: str | Path | None = None, *, compression: str = "zstd",
+            replace: bool = False) -> RecoveryReport:
+    """Rewrite the readable part of ``path`` as a complete MCAP file ``out`` (default :func:`default_output`),
+    written beside it under a temporary name and renamed into place at the end.
 
     Raises :class:`RecordingError` (one line) when ``path`` is missing, not MCAP,
-    holds nothing recoverable or nothing of rtctrl, or ``out`` is ``path`` or
-    cannot be written; ``out`` is then left as it was.
+    holds nothing recoverable or nothing of rtctrl, or ``out`` is ``path``, is not a regular
+    file, exists (unless ``replace``) or cannot be written; ``out`` is then left as it was.
     """
     src = Path(path)
     dst = Path(out) if out is not None else default_output(src)
@@ -449,20 +455,24 @@ def recover(path: str | Path, out: str | Path | None = None, *, compression: str
     try:
         if dst.exists() and dst.resolve() == src.resolve():
             raise RecordingError(f"{dst}: the output must differ from the file being recovered")
-        part = dst.with_name(dst.name + ".part")
-        try:
-            out_file = open(part, "wb")
+        problem = not_a_regular_file(dst)       # os.replace would put a file in place of a device or FIFO
+        if problem:
+            raise RecordingError(f"{dst}: the output {problem}")
+        if dst.exists() and not replace:
+            raise RecordingError(f"{dst} exists: not replaced (--force replaces it)")
+        try:   # a name of its own beside the output: never the source (rec.mcap.part), never another recover's
+            fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".part")
         except OSError as exc:
-            raise RecordingError(f"cannot create {part}: {exc.strerror or exc}") from None
+            raise RecordingError(f"cannot create a file in {dst.parent}: {exc.strerror or exc}") from None
+        part = Path(tmp)
         try:
-            with out_file:
+            with os.fdopen(fd, "wb") as out_file:
                 report = _scan(f, src, dst, out_file, _COMPRESSION[compression])
             os.replace(part, dst)
         except OSError as exc:  # the output (disk full, ...) or reading the source (I/O error)
             raise RecordingError(f"recovering {src} into {dst} failed: {exc.strerror or exc}") from None
         finally:
-            if part.exists():
-                part.unlink()
+            part.unlink(missing_ok=True)
         return report
     finally:
         f.close()

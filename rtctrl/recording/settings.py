@@ -36,7 +36,8 @@ class RecordingConfig:
                                 "writer) or spans this much loop time: bounds the data lost on a crash",
                                 gt=0.0, le=1.0)
     chunk_size: int = setting(1048576, unit="B", doc="close the open chunk once it holds this many uncompressed "
-                              "bytes", ge=1024)
+                              "bytes (at most 16 MiB: the reader refuses chunks past 32 MiB as hostile)", ge=1024,
+                              le=16 << 20)
     compression: str = setting("zstd", doc="chunk compression", choices=("zstd", "none"))
     rotate_bytes: int = setting(1 << 30, unit="B", doc="start a new file (<stem>_000001.mcap, ...) at the first chunk "
                                 "boundary once the file holds this many bytes; each file is complete (footer, "

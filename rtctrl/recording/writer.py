@@ -55,7 +55,8 @@ from rtctrl.errors import RecordingError
 from rtctrl.loop.stats import DEFAULT_BIN_WIDTH, DEFAULT_HIST_MAX, DeadlineStats
 from rtctrl.recording.codec import SCALAR_INDEX, encode_values, flat_values
 from rtctrl.recording.host import host_info
-from rtctrl.recording.rotation import apply_retention, family_regex, resolve_folder, segment_path
+from rtctrl.recording.rotation import (apply_retention, family_regex, not_a_regular_file, resolve_folder,
+                                      segment_path)
 from rtctrl.recording.schemas import (CHANNELS, CYCLE_TOPIC, EVENTS_TOPIC, LOG_TOPIC, MESSAGE_ENCODING,
                                       SCHEMA_ENCODING, STATUS_TOPIC)
 from rtctrl.recording.settings import RecordingConfig
@@ -240,6 +241,11 @@ class Recorder:
         self._size_due = False
         self._has_certificate = False
         self._part = _FileCounts()
+        problem = not_a_regular_file(path)     # never opened, and never removed after a failed start
+        if problem:
+            self._file = None
+            self._closed = True
+            raise RecordingError(f"cannot create recording {path}: it {problem}")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(path, "wb")

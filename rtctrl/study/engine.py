@@ -66,6 +66,18 @@ def execute_all(fn: Callable[[Any], Any], tasks: Mapping[str, Any], on_result: R
         bar.close()
 
 
+def _connect(client_type: Any, scheduler: str | None) -> Any:
+    """A client of the existing scheduler at ``scheduler``; ConfigError (``--scheduler``, one line) when
+    the address is malformed or nothing answers there (Dask's connect timeout, 30 s by default)."""
+    from rtctrl.errors import ConfigError
+
+    try:
+        return client_type(scheduler)
+    except (OSError, ValueError, TypeError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise ConfigError("--scheduler", f"cannot connect to the Dask scheduler {scheduler!r}: {reason}") from None
+
+
 def _on_dask(fn: Callable[[Any], Any], tasks: Mapping[str, Any], on_result: ResultCallback,
              labels: Mapping[str, str], workers: int | None, scheduler: str | None, bar: Any,
              stream: TextIO) -> dict[str, Any]:
@@ -83,7 +95,8 @@ def _on_dask(fn: Callable[[Any], Any], tasks: Mapping[str, Any], on_result: Resu
         mode = "scheduler"
     client = None
     try:
-        client = Client(cluster if cluster is not None else scheduler)   # in the try: no leaked workers
+        # in the try: no leaked workers
+        client = Client(cluster) if cluster is not None else _connect(Client, scheduler)
         n_workers = len(client.scheduler_info()["workers"])
         futures = {client.submit(fn, task, key=f"rtctrl-study-{key}", pure=False): key
                    for key, task in tasks.items()}

@@ -9,13 +9,14 @@ header), written atomically; a failed run is never cached. Not RT.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+
+from rtctrl.outfiles import output_errors, replace_atomically
 
 if TYPE_CHECKING:
     from rtctrl.config import Config
@@ -69,25 +70,23 @@ class RunCache:
         path = self.path(key)
         if not path.is_file():
             return None
-        try:
+        try:      # whatever is wrong with the entry (truncated, foreign, a field missing, a wrong shape)
             with np.load(path, allow_pickle=False) as z:
                 head = json.loads(str(z["header"]))
                 arrays = {k: z[k] for k in self._ARRAYS}
-        except (OSError, ValueError, KeyError):
+            k = len(arrays["cycle"])
+            if not all(a.shape == (k, *tail) for a, tail in zip(arrays.values(), ((2,), (2,), (4,), ()))):
+                return None
+            return RunData(**arrays, reason=str(head["reason"]), safety_text=str(head["safety_text"]),
+                           wall=float(head["wall"]), cached=True)
+        except (OSError, EOFError, zipfile.BadZipFile, ValueError, KeyError, TypeError, IndexError):
             return None
-        return RunData(**arrays, reason=head["reason"], safety_text=head["safety_text"], wall=head["wall"],
-                       cached=True)
 
     def put(self, key: str, run: RunData) -> Path:
-        """Store ``run`` under ``key`` (atomic: a temporary file renamed)."""
-        self.folder.mkdir(parents=True, exist_ok=True)
+        """Store ``run`` under ``key`` (whole or not at all: :func:`rtctrl.outfiles.replace_atomically`);
+        :class:`~rtctrl.errors.OutputError` (one line) when the folder cannot take it."""
         head = json.dumps({"reason": run.reason, "safety_text": run.safety_text, "wall": run.wall})
-        fd, tmp = tempfile.mkstemp(prefix=".run-", suffix=".npz", dir=self.folder)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, header=np.array(head), **{k: getattr(run, k) for k in self._ARRAYS})
-            os.replace(tmp, self.path(key))
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return self.path(key)
+        with output_errors(self.folder):
+            self.folder.mkdir(parents=True, exist_ok=True)
+            return replace_atomically(self.path(key), lambda fh: np.savez(
+                fh, header=np.array(head), **{k: getattr(run, k) for k in self._ARRAYS}))

@@ -14,32 +14,19 @@ JSON (encoding ``application/json``):
 from __future__ import annotations
 
 import json
-import math
 from typing import Any, Callable
 
-import numpy as np
 import zenoh
 
+from rtctrl.recording.codec import json_safe
 from rtctrl.telemetry.session import Keys
 
 _JSON = zenoh.Encoding.APPLICATION_JSON
 
 
-def _finite(obj: Any) -> Any:
-    if isinstance(obj, (np.ndarray, np.generic)):
-        return _finite(obj.tolist())
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
-
-
 def dumps(obj: Any) -> bytes:
     """Compact JSON bytes (numpy arrays as lists); NaN/inf are not valid JSON, so they become null."""
-    return json.dumps(_finite(obj), separators=(",", ":"), allow_nan=False).encode()
+    return json.dumps(json_safe(obj), separators=(",", ":"), allow_nan=False).encode()
 
 
 class Publisher:
