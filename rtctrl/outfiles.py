@@ -7,12 +7,14 @@ only once it is complete (``os.replace``: atomic on POSIX within one file system
 """
 from __future__ import annotations
 
+import csv
+import io
 import os
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import IO, Any, Callable
+from typing import IO, Any, Callable, Iterable, Sequence
 
 from rtctrl.errors import OutputError
 
@@ -30,6 +32,28 @@ def replace_atomically(path: str | Path, write: Callable[[IO[bytes]], Any]) -> P
         Path(tmp).unlink(missing_ok=True)
         raise
     return target
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    """``text`` (UTF-8) into ``path``, whole or not at all."""
+    data = text.encode()
+    return replace_atomically(path, lambda f: f.write(data))
+
+
+def write_csv(path: str | Path, header: Sequence[Any], rows: Iterable[Sequence[Any]]) -> Path:
+    """A CSV file of ``header`` and ``rows`` (the csv module's dialect), whole or not at all."""
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows(rows)
+    return write_text(path, buf.getvalue())
+
+
+def save_figure(fig: Any, path: str | Path, **savefig: Any) -> Path:
+    """A matplotlib figure into ``path`` in the format its suffix names (png, svg, pdf ...), whole or
+    not at all: a failed write keeps the previous image."""
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    return replace_atomically(path, lambda f: fig.savefig(f, format=fmt, **savefig))
 
 
 @contextmanager

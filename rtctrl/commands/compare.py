@@ -60,7 +60,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     from rtctrl.assembly import load_design
     from rtctrl.compare.runner import MISMATCH, run_comparison, tradeoff, with_mismatch, write_outputs
     from rtctrl.compare.table import markdown
-    from rtctrl.outfiles import output_errors
+    from rtctrl.outfiles import output_errors, write_text
 
     kinds = _kinds(args.kinds)
     out = args.out                     # a folder, or none yet (options.output_folder)
@@ -77,7 +77,7 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
         ccfg = with_tuned(ccfg, res.q_yr, res.q_u)
         with output_errors(out):
             out.mkdir(parents=True, exist_ok=True)
-            (out / "tuned.yaml").write_text(res.yaml_snippet())
+            write_text(out / "tuned.yaml", res.yaml_snippet())
         info["tuning"] = {"criterion": res.criterion, "q_yr": res.q_yr, "q_u": res.q_u, "seed": res.seed,
                           "baseline": res.baseline, "evaluations": res.evaluations}
         print(res.yaml_snippet())

@@ -195,13 +195,12 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
 
 def _write_summary(path: Path, summary: dict[str, Any]) -> str:
-    """Write the run's summary to ``path`` whole or not at all (:func:`rtctrl.outfiles.replace_atomically`).
+    """Write the run's summary to ``path`` whole or not at all (:func:`rtctrl.outfiles.write_text`).
     '' when written, else the one line saying why not (the run's exit code keeps its meaning)."""
-    from rtctrl.outfiles import replace_atomically
+    from rtctrl.outfiles import write_text
 
-    text = json.dumps(summary, indent=1, default=str).encode()
     try:
-        replace_atomically(path, lambda f: f.write(text))
+        write_text(path, json.dumps(summary, indent=1, default=str))
     except OSError as exc:
         return f"cannot write the summary {path}: {exc.strerror or exc}"
     return ""

@@ -24,6 +24,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from rtctrl.metrics import PHASES
+from rtctrl.outfiles import save_figure
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -91,7 +92,7 @@ def plot_run(
         ax.grid(True, lw=0.3)
         ax.tick_params(labelsize=8)
     fig.suptitle(title or kind, fontsize=10)
-    fig.savefig(path, dpi=dpi)
+    save_figure(fig, path, dpi=dpi)
 
 
 def plot_workspace(
@@ -145,7 +146,7 @@ def plot_workspace(
     for ax in (ax_all, ax_zoom):
         ax.grid(True, lw=0.3)
         ax.tick_params(labelsize=8)
-    fig.savefig(path, dpi=dpi)
+    save_figure(fig, path, dpi=dpi)
 
 
 def _magnification(max_dev: float, shown: float = 0.012) -> float:
@@ -188,7 +189,7 @@ def plot_disturbance(path: Path, w: np.ndarray, period: float,
         ax.set_xlabel("t [s]")
     fig.suptitle(f"disturbance (σ_a = {sigma_a:g} m/s², σ_y = {sigma_y * 1e3:g} mm; shaded: artificial increase)",
                  fontsize=10)
-    fig.savefig(path, dpi=dpi)
+    save_figure(fig, path, dpi=dpi)
 
 
 def plot_summary(path: Path, rows: Mapping[str, Mapping[str, float]], *, dpi: float = DPI) -> None:
@@ -211,7 +212,7 @@ def plot_summary(path: Path, rows: Mapping[str, Mapping[str, float]], *, dpi: fl
         ax.grid(True, axis="y", lw=0.3)
         ax.tick_params(axis="y", labelsize=8)
     axes[0].legend(fontsize=7)
-    fig.savefig(path, dpi=dpi)
+    save_figure(fig, path, dpi=dpi)
 
 
 def plot_tradeoff(path: Path, rows: Mapping[str, Mapping[str, float]],
@@ -244,4 +245,4 @@ def plot_tradeoff(path: Path, rows: Mapping[str, Mapping[str, float]],
         ax.tick_params(labelsize=8)
     axes[1].legend(fontsize=6, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.suptitle("trade-off: tracking vs. effort and smoothness (lower left is better)", fontsize=10)
-    fig.savefig(path, dpi=dpi)
+    save_figure(fig, path, dpi=dpi)

@@ -33,6 +33,7 @@ import numpy as np
 
 from rtctrl import assembly
 from rtctrl.metrics import disturbance_window, tracking_metrics
+from rtctrl.outfiles import write_text
 
 if TYPE_CHECKING:
     from rtctrl.aniso.robot_design import RobotDesigns
@@ -284,7 +285,7 @@ def write_outputs(out_dir: Path, cfg: Config, runs: Sequence[RunOutput], *,
     rows = {r.kind: r.metrics for r in runs}
     written = [out_dir / "metrics.csv", out_dir / "metrics.md"]
     table.write_csv(written[0], rows)
-    written[1].write_text(table.markdown(rows))
+    write_text(written[1], table.markdown(rows))
     u_lim = max(float(np.max(np.abs(r.records["u"]))) for r in runs) * 1.05 or None
     for r in runs:
         m = r.metrics
@@ -329,6 +330,6 @@ def write_outputs(out_dir: Path, cfg: Config, runs: Sequence[RunOutput], *,
         **(extra_info or {}),
     }
     path = out_dir / "run_info.json"
-    path.write_text(json.dumps(info, indent=1, default=str))
+    write_text(path, json.dumps(info, indent=1, default=str))
     written.append(path)
     return written

@@ -5,12 +5,12 @@ Rows are controllers named by ``controller.kind``; columns are the metrics of
 """
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from rtctrl.metrics import METRICS, PHASES, metric_keys
+from rtctrl.outfiles import write_csv as write_csv_file
 
 _PHASE_TITLES = {
     "all": "whole run",
@@ -25,21 +25,14 @@ def write_csv(path: Path, rows: Mapping[str, Mapping[str, float]]) -> None:
     units = {name: unit for name, unit, _ in METRICS}
     keys = metric_keys()
     header = ["kind"] + [f"{k} [{units[k.rsplit('_', 1)[0]]}]" for k in keys]
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(header)
-        for kind, m in rows.items():
-            w.writerow([kind] + [repr(float(m[k])) for k in keys])
+    write_csv_file(path, header, ([kind] + [repr(float(m[k])) for k in keys] for kind, m in rows.items()))
 
 
 def write_sweep_csv(path: Path, sweep: Sequence[Mapping[str, Any]]) -> None:
     """CSV of a weight sweep (:func:`rtctrl.compare.runner.tradeoff`): kind, param, value, reason, metrics."""
     keys = ["kind", "param", "value", "reason"] + metric_keys()
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(keys)
-        for row in sweep:
-            w.writerow([row[k] if isinstance(row[k], str) else repr(float(row[k])) for k in keys])
+    write_csv_file(path, keys, ([row[k] if isinstance(row[k], str) else repr(float(row[k])) for k in keys]
+                                for row in sweep))
 
 
 def _fmt(v: float) -> str:

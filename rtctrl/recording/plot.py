@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from rtctrl.errors import RecordingError
-from rtctrl.outfiles import replace_atomically
+from rtctrl.outfiles import save_figure
 from rtctrl.recording.reader import Recording
 
 
@@ -74,7 +74,7 @@ def plot_recording(rec: Recording, out: str | Path, *, dpi: int = 110) -> Path:
     fig.tight_layout()
     path = Path(out)
     try:
-        replace_atomically(path, lambda f: fig.savefig(f, dpi=dpi, format="png"))   # an old PNG stays whole
+        save_figure(fig, path, dpi=dpi)              # PNG by its suffix; an old image stays whole
     except OSError as exc:
         raise RecordingError(f"cannot write {path}: {exc.strerror or exc}") from None
     except (ValueError, OverflowError) as exc:   # matplotlib's ticks of absurd values (a torque of 1e308)

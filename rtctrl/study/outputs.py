@@ -21,7 +21,6 @@ Figures use the Agg canvas (no pyplot state). Not RT.
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 from pathlib import Path
@@ -32,6 +31,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from rtctrl.metrics import METRICS
+from rtctrl.outfiles import save_figure, write_csv, write_text
 from rtctrl.study.analysis import CLAIM_METRICS, COLUMNS, paired, summarise
 from rtctrl.study.runner import StudyResult
 
@@ -47,21 +47,13 @@ def _cell(v: Any) -> str:
 
 def write_runs(path: Path, rows: Sequence[dict[str, Any]]) -> None:
     """``runs.csv`` (see the module docstring)."""
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(list(RUN_FIELDS) + list(COLUMNS))
-        for r in rows:
-            w.writerow([_cell(r[k]) for k in RUN_FIELDS + COLUMNS])
+    write_csv(path, list(RUN_FIELDS) + list(COLUMNS), ([_cell(r[k]) for k in RUN_FIELDS + COLUMNS] for r in rows))
 
 
 def write_summary(path: Path, summary: Sequence[dict[str, Any]]) -> None:
     """``summary.csv`` (see the module docstring)."""
     keys = ["kind", "disturbance", "n", "failed"] + [f"{c}_{s}" for c in COLUMNS for s in ("mean", "low", "high")]
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(keys)
-        for r in summary:
-            w.writerow([_cell(r[k]) for k in keys])
+    write_csv(path, keys, ([_cell(r[k]) for k in keys] for r in summary))
 
 
 def _fmt(mean: float, lo: float, hi: float) -> str:
@@ -140,7 +132,7 @@ def plot_induced(path: Path, res: StudyResult) -> None:
         ax.grid(axis="y", alpha=0.3)
     axes[0].legend(fontsize=8)
     axes[0].set_title("disturbance-induced RMS of z and torque increment (mean, 95 % CI)")
-    fig.savefig(path)
+    save_figure(fig, path)
 
 
 def plot_paired(path: Path, res: StudyResult) -> None:
@@ -163,7 +155,7 @@ def plot_paired(path: Path, res: StudyResult) -> None:
     ax.set_xlabel(f"{PROPOSED} − {BASE} [% of {BASE}'s mean]  (< 0: the claim holds)")
     ax.grid(axis="x", alpha=0.3)
     ax.legend(fontsize=8)
-    fig.savefig(path)
+    save_figure(fig, path)
 
 
 PARETO_FIELDS = ("kind", "disturbance", "point", "q_u", "q_du", "n", "failed", "front_kind", "front_all")
@@ -172,11 +164,7 @@ PARETO_FIELDS = ("kind", "disturbance", "point", "q_u", "q_du", "n", "failed", "
 def write_pareto(path: Path, table: Sequence[dict[str, Any]]) -> None:
     """``pareto.csv`` (see the module docstring)."""
     keys = list(PARETO_FIELDS) + [f"{c}_{s}" for c in COLUMNS for s in ("mean", "low", "high")]
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(keys)
-        for r in table:
-            w.writerow([_cell(r[k]) for k in keys])
+    write_csv(path, keys, ([_cell(r[k]) for k in keys] for r in table))
 
 
 def plot_pareto(path: Path, table: Sequence[dict[str, Any]], x: str, y: str) -> None:
@@ -203,19 +191,16 @@ def plot_pareto(path: Path, table: Sequence[dict[str, Any]], x: str, y: str) -> 
         ax.set_ylabel(f"{y} [{_UNITS[y]}]")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.savefig(path)
+    save_figure(fig, path)
 
 
 def write_tuning(csv_path: Path, json_path: Path, tuning: dict[str, dict[str, Any]]) -> None:
     """``tuning.csv`` and ``tuned.json`` (see the module docstring)."""
-    with open(csv_path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["disturbance", "q_u", "n", "failed", "metric", "mean", "low", "high", "chosen"])
-        for dist, t in tuning.items():
-            for g in t["grid"]:
-                w.writerow([dist] + [_cell(g[k]) for k in ("q_u", "n", "failed")] + [t["metric"]]
-                           + [_cell(g[k]) for k in ("mean", "low", "high")] + [g["q_u"] == t["q_u"]])
-    json_path.write_text(json.dumps(tuning, indent=1))
+    write_csv(csv_path, ["disturbance", "q_u", "n", "failed", "metric", "mean", "low", "high", "chosen"],
+              ([dist] + [_cell(g[k]) for k in ("q_u", "n", "failed")] + [t["metric"]]
+               + [_cell(g[k]) for k in ("mean", "low", "high")] + [g["q_u"] == t["q_u"]]
+               for dist, t in tuning.items() for g in t["grid"]))
+    write_text(json_path, json.dumps(tuning, indent=1))
 
 
 def _grid_report(res: StudyResult) -> list[str]:
@@ -254,8 +239,8 @@ def write_outputs(out_dir: Path, res: StudyResult) -> list[Path]:
     paths = [out_dir / n for n in ("runs.csv", "summary.csv", "disturbances.json", "report.md")]
     write_runs(paths[0], res.rows)
     write_summary(paths[1], summarise(res.rows))
-    paths[2].write_text(json.dumps(res.disturbances, indent=1))
-    paths[3].write_text(report_markdown(res))
+    write_text(paths[2], json.dumps(res.disturbances, indent=1))
+    write_text(paths[3], report_markdown(res))
     paths.append(out_dir / "study_induced.png")
     plot_induced(paths[-1], res)
     if BASE in res.kinds and PROPOSED in res.kinds:
