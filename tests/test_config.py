@@ -110,6 +110,8 @@ BAD = [
     (["drives.rated_torque=1e12"], "drives.rated_torque", "<= 4.29497e+06"),
     (["drives.sdo_timeout=1e308"], "drives.sdo_timeout", "<= 60"),
     (["drives.boot_timeout=1e10"], "drives.boot_timeout", "<= 600"),
+    (["plant.encoder_noise=1e308"], "plant.encoder_noise", "<= 0.1"),         # was: exit 1, "fk: ... inf"
+    (["disturbance.sigma_a=1e308"], "disturbance.sigma_a", "<= 100"),          # was: exit 1, "the DARE has no ..."
     (["drives.backend=canopen402", "drives.sync_cob_id=385"], "drives.sync_cob_id", "TPDO1 identifier of node 1"),
     (["drives.backend=canopen402", "drives.sync_cob_id=513"], "drives.sync_cob_id", "RPDO1 identifier of node 1"),
 ]

@@ -94,8 +94,11 @@ class DisturbanceConfig:
     ss_C: tuple[float, ...] = setting((), unit="1", doc="model statespace: C (4 x n, row-major)")
     ss_D: tuple[float, ...] = setting((), unit="1", doc="model statespace: D (4 x 4, row-major); "
                                                         "empty = zero")
-    sigma_a: float = setting(0.05, unit="m/s^2", doc="std of the acceleration (force) noise per axis", ge=0)
-    sigma_y: float = setting(2.0e-4, unit="m", doc="std of the measured-position noise per axis", ge=0)
+    sigma_a: float = setting(0.05, unit="m/s^2", doc="std of the acceleration (force) noise per axis "
+                                                                 "(at most 100 m/s^2, 10 g)", ge=0, le=100)
+    sigma_y: float = setting(2.0e-4, unit="m", doc="std of the measured-position noise per axis "
+                                                              "(at most 0.05 m, a fifth of the workspace)",
+                             ge=0, le=0.05)
     window_start: float = setting(4.0, unit="s", doc="start of the amplitude increase window", ge=0)
     window_end: float = setting(5.0, unit="s", doc="end (exclusive) of the amplitude increase window", ge=0)
     gain: float = setting(5.0, unit="1", doc="amplitude factor inside the window", ge=0)
