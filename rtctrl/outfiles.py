@@ -10,6 +10,8 @@ from __future__ import annotations
 import csv
 import io
 import os
+import stat
+import sys
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -20,24 +22,106 @@ from rtctrl.errors import OutputError
 
 
 def replace_atomically(path: str | Path, write: Callable[[IO[bytes]], Any]) -> Path:
-    """``write(f)`` into a temporary file in ``path``'s folder, then rename it to ``path``; on any error
-    the temporary file is removed, ``path`` is left as it was and the error propagates. Returns ``path``."""
-    target = Path(path)
+    """``write(f)`` into a temporary file in the folder of ``path`` (of the file it links to, for a
+    symbolic link), flushed to the disk, then renamed over it; on any error the temporary file is
+    removed, ``path`` is left as it was and the error propagates. The file gets the mode of the file
+    it replaces, else the one ``open()`` would give (0666 less the umask). Returns ``path``."""
+    target = Path(os.path.realpath(path))
+    try:
+        mode = target.stat().st_mode & 0o777              # its permissions (no set-id bits on a new file)
+    except FileNotFoundError:
+        mode = 0o666 & ~_umask()
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
+            f.flush()
+            os.fchmod(f.fileno(), mode)
+            os.fsync(f.fileno())                      # whole on the disk before the name points to it
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return target
+    _sync_folder(target.parent)
+    return Path(path)
+
+
+def _sync_folder(folder: Path) -> None:
+    """Flush the folder's entry of a renamed file to the disk (best effort: some file systems refuse)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _umask() -> int:
+    """The process's umask, read without changing it (``os.umask`` sets it: a race with other threads
+    creating files); 0o022 where /proc does not say."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    return 0o022
 
 
 def write_text(path: str | Path, text: str) -> Path:
     """``text`` (UTF-8) into ``path``, whole or not at all."""
     data = text.encode()
     return replace_atomically(path, lambda f: f.write(data))
+
+
+def write_text_or_stream(path: str | Path, text: str) -> None:
+    """``text`` into ``path``: a regular file (or none yet) whole or not at all (:func:`write_text`); a
+    stream as it comes: this process's own standard streams and descriptors (/dev/stdout, /dev/stderr,
+    /dev/fd/N: written to the descriptor, whatever it is redirected to; never reopened, which would
+    truncate or replace a log file), a FIFO or a device (opened without waiting for a reader: a FIFO
+    nobody reads is an error, not a hang)."""
+    fd = own_descriptor(Path(path))
+    if fd is not None:
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+        _write_all(fd, text.encode())
+        return
+    target = Path(path)
+    try:
+        mode = target.stat().st_mode
+    except FileNotFoundError:
+        mode = stat.S_IFREG
+    if stat.S_ISREG(mode):
+        write_text(target, text)
+        return
+    fd = os.open(target, os.O_WRONLY | os.O_NONBLOCK)    # ENXIO: a FIFO with no reader
+    try:
+        os.set_blocking(fd, True)
+        _write_all(fd, text.encode())
+    finally:
+        os.close(fd)
+
+
+def own_descriptor(path: Path) -> int | None:
+    """The descriptor that /dev/stdout, /dev/stderr, /dev/fd/N or /proc/self/fd/N name, else None."""
+    text = str(path)
+    if text in ("/dev/stdout", "/dev/stderr"):
+        return 1 if text.endswith("out") else 2
+    for prefix in ("/dev/fd/", "/proc/self/fd/"):
+        if text.startswith(prefix) and text[len(prefix):].isdigit():
+            return int(text[len(prefix):])
+    return None
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
 
 
 def write_csv(path: str | Path, header: Sequence[Any], rows: Iterable[Sequence[Any]]) -> Path:

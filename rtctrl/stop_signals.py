@@ -1,13 +1,14 @@
 """The signals that stop the daemon, and how its helper processes are kept from dying of them.
 
-A terminal that closes (SIGHUP), Ctrl-C, ``kill -- -PGID`` or ``pkill -f rtctrl`` signals the whole
-process group: the daemon, its sidecar and multiprocessing's resource tracker alike. The daemon
+A terminal that closes (SIGHUP), Ctrl-C, ``kill -- -PGID`` or a service manager's
+``KillMode=control-group`` signals every process of the daemon: the daemon, its sidecar and
+multiprocessing's resource tracker alike. The daemon
 turns every signal of :data:`STOP_SIGNALS` into a clean stop (:mod:`rtctrl.commands.run`); its
 helpers must neither die of one (a killed sidecar leaves a recording without its footer and its
 last cycles) nor stop before the daemon has pushed its last cycle. So they are started with these
 signals blocked (:func:`stop_signals_blocked`: the mask is inherited through fork and exec): the
 sidecar unblocks them once its own handlers are in (:mod:`rtctrl.telemetry.sidecar`), the resource
-tracker never does (it leaves when the daemon's end of its pipe closes). Stdlib only (a
+tracker only SIGINT and SIGTERM, which it ignores (it leaves when the daemon's end of its pipe closes). Stdlib only (a
 ground-floor module).
 """
 from __future__ import annotations

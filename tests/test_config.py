@@ -220,12 +220,11 @@ def test_command_options_are_checked_before_anything_runs(tmp_path, capsys):
 
     afile = tmp_path / "afile"
     afile.write_text("x")
-    fifo = tmp_path / "fifo"
-    os.mkfifo(fifo)
     cases = [
         (["run", "--summary-json", str(tmp_path)], "--summary-json", "is a folder"),
         (["run", "--summary-json", str(tmp_path / "missing" / "s.json")], "--summary-json", "does not exist"),
-        (["run", "--summary-json", str(fifo)], "--summary-json", "not a regular file"),
+        (["plot", "x.mcap", "--out", str(tmp_path / ("a" * 300) / "x.png")], "--out", "File name too long"),
+        (["study", "--out", str(tmp_path / ("a" * 300) / "x")], "--out", "File name too long"),
         (["compare", "--out", str(afile / "x")], "--out", "is not a folder"),
         (["study", "--out", str(afile / "x")], "--out", "is not a folder"),
         (["study", "--out", str(tmp_path / "s"), "--cache", str(afile)], "--cache", "is not a folder"),

@@ -365,6 +365,31 @@ def test_a_summary_that_cannot_be_written_keeps_the_safety_stop_and_leaves_no_ha
     assert [p.name for p in tmp_path.iterdir()] == ["s.json"]                     # no temporary left
 
 
+def test_the_summary_can_go_to_a_stream(tmp_path):
+    """--summary-json /dev/stdout takes the JSON as it comes, through the daemon's own descriptor: into a
+    pipe, and appended to a log file stdout is redirected to (a review found the first stream version
+    replacing that log file by the summary); a FIFO nobody reads is one line and exit 4, not a hang."""
+    cmd = _cmd(DEFAULT, Path("/dev/stdout"), "--duration", "0.2", sets=STALL)
+    proc = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout[proc.stdout.index("\n{\n") + 1:])
+    assert summary["reason"] == "completed" and summary["cycles"] > 0
+    log = tmp_path / "daemon.log"
+    log.write_text("an earlier line\n")
+    with open(log, "a") as out:
+        proc = subprocess.run(cmd, cwd=ROOT, env=_env(), stdout=out, stderr=subprocess.PIPE, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    text = log.read_text()
+    assert text.startswith("an earlier line\nrtctrl run: drives configured") and "rtctrl run: completed" in text
+    assert json.loads(text[text.index("\n{\n") + 1:])["reason"] == "completed"
+    fifo = tmp_path / "nobody.fifo"
+    os.mkfifo(fifo)
+    proc = subprocess.run(_cmd(DEFAULT, fifo, "--duration", "0.2", sets=STALL), cwd=ROOT, env=_env(),
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 4
+    assert proc.stderr.strip() == f"rtctrl: cannot write the summary {fifo}: No such device or address"
+
+
 def test_a_record_path_that_is_a_device_is_refused_and_kept(tmp_path):
     """Was (an independent test, 18 Dec): `--record` onto a device node that refused the writes
     (a /dev/full twin) deleted the node after the failed start."""

@@ -641,6 +641,61 @@ def test_a_restart_has_the_whole_grace_for_its_first_heartbeat():
     assert res.reason == "stopped" and res.safety == SafetyCode.OK and res.cycles > 400, res.safety_text
 
 
+@pytest.mark.parametrize("scenario, stop_by", [
+    ("hung at 1 s", 3.0),                         # alive and silent: one grace after its last heartbeat
+    ("hung at 1 s, dead at 2.9 s, back at 4.8 s", 3.0),   # measured from its last heartbeat, not its death
+    ("crash loop: back 1.5 s after each death, one heartbeat, dead 1.5 s later", 4.5),
+    ("dead at 1 s, back at 2.65 s, first heartbeat at 3.0 s", None),   # the restart of the real sidecar
+])
+def test_the_command_plane_is_lost_one_grace_after_the_last_sign_of_life(monkeypatch, scenario, stop_by):
+    """check_mailbox on a clock of 2 ms cycles, grace 2 s: each heartbeat, and a restarted sidecar's
+    return, is a sign of life; no sign of life for the grace stops the robot, whatever happened in
+    between. Was (a review, 18 Dec, of the rule that counted a restart's silence from its return only):
+    a sidecar that hung, then died and came back stopped the robot 5.8 s after its last heartbeat, a
+    crash loop only after (restarts + 1) graces."""
+    import time
+
+    from rtctrl.loop.runner import CommandPlane, _CommandPlane
+
+    clock = [0.0]
+    monkeypatch.setattr(time, "monotonic", lambda: clock[0])
+
+    class Box:
+        lost_since = None
+        heartbeat = 0
+
+    box = Box()
+    plane = _CommandPlane(CommandPlane(box, lambda theta: 0.0, grace=2.0), None, None, None, None)
+
+    def state(t):                                  # (lost_since, beating) of the scenario at time t
+        if scenario.startswith("hung at 1 s, dead"):
+            return (2.9 if 2.9 <= t < 4.8 else None), t < 1.0 or 4.8 <= t < 4.802
+        if scenario.startswith("hung"):
+            return None, t < 1.0
+        if scenario.startswith("crash loop"):      # dies at 1, 4, 7 ...; back 1.5 s later, one beat, dies again
+            if t < 1.0:
+                return None, True
+            phase, start = (t - 1.0) % 3.0, 1.0 + 3.0 * ((t - 1.0) // 3.0)
+            return (start if phase < 1.5 else None), 1.5 <= phase < 1.502
+        return (1.0 if 1.0 <= t < 2.65 else None), t < 1.0 or t >= 3.0
+
+    stopped_at = None
+    for k in range(6000):                          # 12 s
+        t = clock[0] = k * 0.002
+        since, beating = state(t)
+        box.lost_since = since
+        if beating:
+            box.heartbeat += 1
+        code, text = plane.check_mailbox()
+        if code != SafetyCode.OK:
+            stopped_at = t
+            break
+    if stop_by is None:
+        assert stopped_at is None, (scenario, stopped_at, text)
+    else:
+        assert stopped_at is not None and stopped_at <= stop_by + 0.01, (scenario, stopped_at)
+
+
 def test_a_stop_command_during_the_start_up_gate_is_taken_and_the_drives_are_never_enabled():
     """The gate polls the mailbox: a stop ends the run before the enable (0 cycles, drives never
     enabled, the stop answered); another verb is refused with the reason."""

@@ -154,7 +154,8 @@ def test_magic_magic_file_one_line(tmp_path):
     for cmd in ("stats", "plot"):
         _assert_one_line_exit_1(_cli(cmd, str(path)), str(path), "empty MCAP file")
     _assert_one_line_exit_1(_cli("recover", str(path)), "nothing recoverable")
-    assert not (tmp_path / "mm.recovered.mcap").exists() and not [p for p in tmp_path.iterdir() if p.suffix == ".part"]
+    assert not (tmp_path / "mm.recovered.mcap").exists()
+    assert not [p for p in tmp_path.iterdir() if p.suffix in (".part", ".tmp")]
 
 
 def test_short_files_with_magic_at_both_ends(tmp_path, base):
@@ -456,7 +457,7 @@ def test_fuzz_mutated_recordings_give_a_result_or_one_line(fuzz_bases, tmp_path)
             report = recover(src, out)
         except RecordingError as exc:
             assert "\n" not in str(exc), context
-            assert not out.exists() and not [p for p in out.parent.iterdir() if p.suffix == ".part"], context
+            assert not out.exists() and not [p for p in out.parent.iterdir() if p.suffix in (".part", ".tmp")], context
             outcomes["recover error"] = outcomes.get("recover error", 0) + 1
         else:
             try:
@@ -537,14 +538,17 @@ def _bomb(path: Path, usize: int, compression: str, payload: bytes) -> None:
 
 def test_decompression_bombs_are_refused_before_anything_is_allocated(tmp_path):
     """Was: a 33 kB file whose chunk announced 1 GiB took 2.2 GB of memory in `stats`, an lz4 chunk
-    3.2 GB in `recover`, and a 8 kB zstd frame of 256 MiB of zeros kept `stats` busy for minutes."""
+    3.2 GB in `recover`, and a 8 kB zstd frame of 256 MiB of zeros kept `stats` busy for minutes (a
+    review found then that three 32 MiB frames of zeros, each within the size limit, took 74 s)."""
     import zstandard
 
     from rtctrl.recording.reader import MAX_CHUNK_BYTES
 
     zeros = zstandard.ZstdCompressor().compress(b"\0" * (MAX_CHUNK_BYTES + 1))
+    within = zstandard.ZstdCompressor().compress(b"\0" * MAX_CHUNK_BYTES)     # in size, not in ratio
     cases = {"huge.mcap": (1 << 30, "zstd", zeros[:64], "announces 1073741824 uncompressed bytes"),
              "zeros.mcap": (MAX_CHUNK_BYTES + 1, "zstd", zeros, f"more than {MAX_CHUNK_BYTES}"),
+             "ratio.mcap": (MAX_CHUNK_BYTES, "zstd", within, "no recording compresses 1024 to 1"),
              "lz4.mcap": (100, "lz4", b"\x04\x22\x4d\x18" + b"\0" * 32, "compressed with 'lz4'"),
              "liar.mcap": (1000, "zstd", zstandard.ZstdCompressor().compress(b"\0" * 5000), "zstd frame of 5000")}
     for name, (usize, compression, payload, word) in cases.items():
@@ -560,3 +564,51 @@ def test_decompression_bombs_are_refused_before_anything_is_allocated(tmp_path):
         except RecordingError as exc:
             assert "\n" not in str(exc)
         assert report is None or report.total_messages == 0, name
+    # a review found two ways around it: a compression name of 0x20000000 bytes (the check allocated
+    # them: 542 MiB for an 87-byte file), and chunks claiming more data than their record holds (their
+    # frames small, the claimed length running into the next record: 12.6 MB decompressed from 66 kB)
+    frame = zstandard.ZstdCompressor().compress(b"\0" * 4096)
+    cases = (("clen.mcap", 0x20000000, len(frame), "names its compression in 536870912 bytes"),
+             ("overlap.mcap", 4, len(frame) + (1 << 16), r"claims \d+ bytes of data in a record"))
+    for name, clen, claim, word in cases:
+        body = struct.pack("<QQQII", 0, 0, 4096, 0, clen) + b"zstd" + struct.pack("<Q", claim) + frame
+        path = tmp_path / name
+        path.write_bytes(MAGIC + struct.pack("<BQ", 0x01, 8) + b"\0" * 8 + struct.pack("<BQ", 0x06, len(body)) + body
+                         + struct.pack("<BQ", 0x0F, 4) + b"\0" * 4 + struct.pack("<BQQQI", 0x02, 20, 0, 0, 0) + MAGIC)
+        with pytest.raises(RecordingError, match=word):
+            read_recording(path)
+
+
+def test_a_chunk_hidden_in_another_record_and_indexed_in_the_summary_is_refused(base, tmp_path):
+    """Was (a review, 18 Dec): the reader seeks to the summary's chunk offsets; a 512 MiB chunk inside
+    the body of an unknown record, indexed there with a correct summary CRC, escaped the check of the
+    data section's chunks and took 1 GB."""
+    import zlib
+
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, ChunkIndex, DataEnd, Header, Statistics
+
+    b = RecordBuilder()
+    Header(profile="", library="hide").write(b)
+    hidden = RecordBuilder()
+    Chunk(message_start_time=0, message_end_time=0, uncompressed_size=512 << 20, uncompressed_crc=0,
+          compression="", data=b"").write(hidden)
+    body = hidden.end()
+    start = len(MAGIC) + b.count + 9                    # the hidden chunk's offset: in the unknown record's body
+    b.start_record(0x80)
+    b.write(body)
+    b.finish_record()
+    DataEnd(data_section_crc=0).write(b)
+    summary_start = len(MAGIC) + b.count
+    Statistics(message_count=1, schema_count=0, channel_count=0, attachment_count=0, metadata_count=0,
+               chunk_count=1, message_start_time=0, message_end_time=0, channel_message_counts={}).write(b)
+    ChunkIndex(message_start_time=0, message_end_time=0, chunk_start_offset=start, chunk_length=len(body),
+               message_index_offsets={}, message_index_length=0, compression="", compressed_size=0,
+               uncompressed_size=512 << 20).write(b)
+    head = b.end()
+    footer = struct.pack("<BQQQ", 0x02, 20, summary_start, 0)
+    crc = zlib.crc32(head[summary_start - len(MAGIC):] + footer)
+    path = tmp_path / "hidden.mcap"
+    path.write_bytes(MAGIC + head + footer + struct.pack("<I", crc) + MAGIC)
+    with pytest.raises(RecordingError, match=f"indexes a chunk at byte {start}"):
+        read_recording(path)

@@ -388,3 +388,26 @@ def test_a_scene_sent_to_the_sidecar_needs_no_numba(tmp_path):
     p, numba_imported = json.loads(out)
     assert not numba_imported
     assert p == KIN.fk(theta).tolist()                               # bitwise the compiled FK
+
+
+def test_a_hold_with_a_scene_every_cycle_reads_back_and_recovers_whole(tmp_path):
+    """The reader's ratio limit against decompression bombs must pass the best-compressing recording
+    the recorder writes: a robot holding still (identical trail points in every scene) with a scene
+    every cycle (5 ms, scene_rate 200 Hz) compresses up to 110 to 1 (a review found a first limit of
+    64 to 1 refusing it, and recover dropping 98 % of its cycles)."""
+    from rtctrl.record import new_records
+
+    n = 1500
+    recs = new_records(n)
+    recs["cycle"] = recs["seq"] = np.arange(n)
+    recs["t_deadline"] = recs["t_wake"] = 100.0 + np.arange(n) * 0.005
+    recs["drive_state"], recs["drive_status"] = 2, 0x0237
+    recs["y"] = recs["r"] = [0.05, 0.0]
+    recs["theta"] = KIN.ik(recs["y"])
+    path = tmp_path / "hold.mcap"
+    write(path, recs, RecordingConfig(scene_rate=200.0), scene=True)
+    assert len(read_recording(path).cycles) == n
+    out = tmp_path / "hold.recovered.mcap"
+    report = recover(path, out)
+    assert report.last_cycle == n - 1 and not report.skipped_chunks
+    assert len(read_recording(out).cycles) == n

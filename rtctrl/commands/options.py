@@ -10,6 +10,7 @@ import os
 from pathlib import Path
 from typing import Callable, TypeVar
 
+from rtctrl.outfiles import own_descriptor
 from rtctrl.recording.rotation import not_a_regular_file
 
 _N = TypeVar("_N", int, float)
@@ -47,27 +48,56 @@ def count(text: str) -> int:
 
 
 def output_file(text: str) -> Path:
-    """A file a command writes (replacing it when it exists): its folder must exist, and the path must
-    not be anything but a regular file (a folder, a device such as /dev/full, a FIFO)."""
-    path = Path(os.path.expanduser(text))
-    if not text or "\0" in text:
-        raise argparse.ArgumentTypeError(f"not a file name: {text!r}")
+    """A file a command writes (replacing it when it exists): in a folder that exists and takes files,
+    and nothing but a regular file (not a folder, a device such as /dev/full, a FIFO)."""
+    path = _named(text, "file")
     problem = not_a_regular_file(path)
     if problem:
         raise argparse.ArgumentTypeError(f"{path}: {problem}; give a file name")
-    if not path.parent.is_dir():
-        raise argparse.ArgumentTypeError(f"{path}: the folder {path.parent} does not exist")
-    return path
+    return _in_a_folder(path)
+
+
+def output_stream(text: str) -> Path:
+    """A file a command writes (as :func:`output_file`), or a stream that takes the text as it comes
+    (/dev/stdout, a FIFO, a terminal: :func:`rtctrl.outfiles.write_text_or_stream`)."""
+    path = _named(text, "file")
+    if own_descriptor(path) is not None:                   # /dev/stdout, /dev/fd/3 ...: whatever they lead to
+        return path
+    problem = not_a_regular_file(path)
+    if problem.startswith("is not a regular file"):        # a device, a FIFO, a socket: written as a stream
+        return path
+    if problem:
+        raise argparse.ArgumentTypeError(f"{path}: {problem}; give a file name")
+    return _in_a_folder(path)
 
 
 def output_folder(text: str) -> Path:
     """A folder a command writes into (made when missing): not an existing file, and not below one."""
-    path = Path(os.path.expanduser(text))
+    path = _named(text, "folder")
+    try:
+        for where in (path, *path.parents):
+            if where.exists():
+                if not where.is_dir():
+                    raise argparse.ArgumentTypeError(f"{path}: {where} is not a folder")
+                break
+    except OSError as exc:                            # a name too long, a folder that cannot be searched
+        raise argparse.ArgumentTypeError(f"{path}: {exc.strerror or exc}") from None
+    return path
+
+
+def _named(text: str, what: str) -> Path:
     if not text or "\0" in text:
-        raise argparse.ArgumentTypeError(f"not a folder name: {text!r}")
-    for where in (path, *path.parents):
-        if where.exists():
-            if not where.is_dir():
-                raise argparse.ArgumentTypeError(f"{path}: {where} is not a folder")
-            break
+        raise argparse.ArgumentTypeError(f"not a {what} name: {text!r}")
+    return Path(os.path.expanduser(text))
+
+
+def _in_a_folder(path: Path) -> Path:
+    try:
+        there = path.parent.is_dir()
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{path}: {exc.strerror or exc}") from None
+    if not there:
+        raise argparse.ArgumentTypeError(f"{path}: the folder {path.parent} does not exist")
+    if not os.access(path.parent, os.W_OK | os.X_OK):      # the file is written beside its name, then renamed
+        raise argparse.ArgumentTypeError(f"{path}: the folder {path.parent} is not writable")
     return path

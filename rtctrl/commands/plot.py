@@ -11,10 +11,11 @@ if TYPE_CHECKING:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from rtctrl.commands.options import dpi_value
+    from rtctrl.commands.options import dpi_value, output_file
 
     p.add_argument("file", metavar="FILE", help="the MCAP recording")
-    p.add_argument("--out", "-o", metavar="PNG", default=None, help="output image (default: FILE with .png)")
+    p.add_argument("--out", "-o", metavar="PNG", type=output_file, default=None,
+                   help="output image (default: FILE with .png)")
     p.add_argument("--dpi", type=dpi_value, default=110, metavar="N",
                    help="image resolution, dots per inch (default 110)")
 

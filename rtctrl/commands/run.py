@@ -83,14 +83,14 @@ EXIT_LOST = 4
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The daemon's options (besides --config / --set)."""
-    from rtctrl.commands.options import output_file
+    from rtctrl.commands.options import output_stream
 
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="run this many seconds (default: loop.duration, else until the trajectory ends)")
     p.add_argument("--record", type=Path, default=None, metavar="FILE",
                    help="record every cycle to this MCAP file (in the sidecar; default when "
                         "recording.enabled: a timestamped file in recording.folder)")
-    p.add_argument("--summary-json", type=output_file, default=None, metavar="FILE",
+    p.add_argument("--summary-json", type=output_stream, default=None, metavar="FILE",
                    help="write the run summary (statistics, tracking, final drive states, events) as JSON")
 
 
@@ -182,25 +182,25 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     if result.reason == "safety":
         print(f"rtctrl: safety stop: {result.safety_text}", file=sys.stderr)
         return EXIT_SAFETY
-    if unwritten:
-        return EXIT_LOST
+    lost = False
     if side is not None and not side.get("ok", True):
+        lost = True
         what = [name for name in ("data_lost", "telemetry_lost", "stop_path_lost") if side.get(name)]
         failures = "; ".join(f"{part}: {why}" for part, why in side.get("failures", {}).items())
         print(f"rtctrl: run ended with {', '.join(what) or 'losses'}" + (f" ({failures})" if failures else "")
               + f"; records lost {side.get('records_lost', 0)}, sidecar restarts {side.get('restarts', 0)}",
               file=sys.stderr)
-        return EXIT_LOST
-    return 0
+    return EXIT_LOST if lost or unwritten else 0
 
 
 def _write_summary(path: Path, summary: dict[str, Any]) -> str:
-    """Write the run's summary to ``path`` whole or not at all (:func:`rtctrl.outfiles.write_text`).
-    '' when written, else the one line saying why not (the run's exit code keeps its meaning)."""
-    from rtctrl.outfiles import write_text
+    """Write the run's summary to ``path`` whole or not at all, or into the stream it names (/dev/stdout,
+    a FIFO: :func:`rtctrl.outfiles.write_text_or_stream`). '' when written, else the one line saying
+    why not (the run's exit code keeps its meaning)."""
+    from rtctrl.outfiles import write_text_or_stream
 
     try:
-        write_text(path, json.dumps(summary, indent=1, default=str))
+        write_text_or_stream(path, json.dumps(summary, indent=1, default=str) + "\n")
     except OSError as exc:
         return f"cannot write the summary {path}: {exc.strerror or exc}"
     return ""

@@ -716,26 +716,33 @@ class _CommandPlane:
                  clock: Clock) -> None:
         self.commands, self.start_distance, self.grace = plane.mailbox, plane.start_distance, plane.grace
         self.drives, self.stop, self.controller, self.clock = drives, stop, controller, clock
-        self._beat = -1                     # the mailbox's heartbeat last seen, and when it changed
-        self._beat_t = time.monotonic()
+        self._beat = -1                     # the mailbox's heartbeat last seen, and its last sign of life:
+        self._beat_t = time.monotonic()     # a change of it, or a restarted process's return
+        self._dead = False
 
     def check_mailbox(self) -> tuple[SafetyCode, str]:
-        """SIDECAR_LOST when no remote ``stop`` can arrive any more: the mailbox's process has been
-        dead (``lost_since``) or, alive, silent (its ``heartbeat`` unchanged: hung) for more than
-        ``grace`` s. A restart's silence counts from its return: the time it was dead is the dead
-        rule's, each rule has the whole grace. RT-safe (attribute reads)."""
+        """SIDECAR_LOST when no remote ``stop`` can arrive any more: no sign of life of the mailbox's
+        process for more than ``grace`` s: dead (``lost_since``) since then, or alive and silent (its
+        ``heartbeat`` unchanged: hung). A sign of life is a heartbeat, or a restarted process's return
+        (its first heartbeat may wait for its first batch of the backlog). A sidecar that hangs and
+        then dies is measured from its last heartbeat. RT-safe (attribute reads)."""
         commands = self.commands
         now = time.monotonic()
         since = commands.lost_since          # read once: the watcher thread clears it when a restart is ready
         beat = commands.heartbeat
-        if beat != self._beat or since is not None:
+        if beat != self._beat:
             self._beat, self._beat_t = beat, now
-        if since is not None and now - since > self.grace:
+        if since is not None:
+            self._dead = True
+            if now - min(since, self._beat_t) <= self.grace:
+                return SafetyCode.OK, ""
             why = "dead"
-        elif now - self._beat_t > self.grace:
-            why = "silent"
         else:
-            return SafetyCode.OK, ""
+            if self._dead:                   # back: its return is a sign of life
+                self._dead, self._beat_t = False, now
+            if now - self._beat_t <= self.grace:
+                return SafetyCode.OK, ""
+            why = "silent"
         return (SafetyCode.SIDECAR_LOST,
                 f"no live sidecar for more than {self.grace:g} s ({why}): the command plane (remote stop) is gone")
 

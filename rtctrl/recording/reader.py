@@ -41,6 +41,11 @@ _FOOTER_RECORD = len(_FOOTER_HEAD) + 20
 MAX_CHUNK_BYTES = 32 << 20
 #: Chunk compressions rtctrl writes (``recording.compression``: zstd | none).
 CHUNK_COMPRESSIONS = ("zstd", "")
+#: No chunk of a recording compresses better: cycles alone about 3 to 28 to 1, the robot scene of a
+#: hold (identical trail points) up to 110 to 1 (a scene every cycle, measured 18 Dec); a chunk that
+#: claims more is a bomb (32 MiB of zeros: 3.7 million empty records for the parser). With the chunk's
+#: data inside its record (checked), parsing a hostile file costs at most this ratio times its size.
+MAX_CHUNK_RATIO, _RATIO_SLACK = 1024, 64 << 10
 _RECORD_HEAD = struct.Struct("<BQ")
 _CHUNK_HEAD = struct.Struct("<QQQII")         # start, end time, uncompressed size, CRC, compression length
 _OP_CHUNK, _OP_DATA_END = 0x06, 0x0F
@@ -90,9 +95,10 @@ def open_mcap(path: str | Path) -> IO[bytes]:
     return f
 
 
-def _complete(f: IO[bytes], p: Path) -> None:
+def _complete(f: IO[bytes], p: Path) -> set[int]:
     """Check that the file ends in a footer record and the closing magic (the writer closed it), that
-    the summary matches its CRC, and that no chunk is larger or compressed otherwise than rtctrl writes."""
+    the summary matches its CRC, and that every chunk is one rtctrl could write; returns the chunks'
+    offsets."""
     f.seek(0, 2)
     size = f.tell()
     if size <= 2 * len(MAGIC):
@@ -108,12 +114,28 @@ def _complete(f: IO[bytes], p: Path) -> None:
     try:
         if summary_start:
             _check_summary(f, p, summary_start, footer, crc)
-        _check_chunks(f, p, summary_start or footer)
+        chunks = _check_chunks(f, p, summary_start or footer)
     except RecordingError:
         raise
     except DAMAGE as exc:                             # a header cut short, a zstd frame header torn
         raise _damaged(p, f"data section: {one_line(exc)}") from None
     f.seek(0)
+    return chunks
+
+
+def _checked_reader(f: IO[bytes], p: Path) -> tuple[McapReader, Any]:
+    """(the mcap reader, its summary or None) of a complete file (:func:`_complete`) whose summary indexes
+    no chunk but the checked ones: the reader seeks to the indexed offsets, so a chunk hidden in another
+    record's body and indexed there would escape the check."""
+    chunks = _complete(f, p)
+    reader = _reader(f)
+    with _damage(p, "summary"):
+        summary = reader.get_summary()
+    for index in summary.chunk_indexes if summary is not None else ():
+        if index.chunk_start_offset not in chunks:
+            raise _damaged(p, f"the summary indexes a chunk at byte {index.chunk_start_offset} that the data "
+                              "section does not hold")
+    return reader, summary
 
 
 def _damaged(p: Path, what: str) -> RecordingError:
@@ -139,31 +161,50 @@ def _check_summary(f: IO[bytes], p: Path, start: int, footer: int, crc: int) -> 
         raise _damaged(p, "summary CRC mismatch: its chunk index cannot be trusted")
 
 
-def _check_chunks(f: IO[bytes], p: Path, end: int) -> None:
-    """Walk the data section's record headers (seeking over their bodies) up to ``end``: every chunk at
-    most :data:`MAX_CHUNK_BYTES` uncompressed, compressed with one of :data:`CHUNK_COMPRESSIONS`, its
-    zstd frame announcing no other size. A torn or overlong record is the mcap reader's to report."""
+def _check_chunks(f: IO[bytes], p: Path, end: int) -> set[int]:
+    """Walk the data section's record headers (seeking over their bodies) up to ``end``: every chunk
+    plausible (:func:`chunk_problem`); returns their offsets. A torn or overlong record is the mcap
+    reader's to report."""
+    offsets: set[int] = set()
     pos = len(MAGIC)
     while pos + _RECORD_HEAD.size <= end:
         f.seek(pos)
         opcode, length = _RECORD_HEAD.unpack(f.read(_RECORD_HEAD.size))
         if opcode == _OP_DATA_END:
-            return
+            break
         if opcode == _OP_CHUNK and length >= _CHUNK_HEAD.size:
             _t0, _t1, usize, _crc, clen = _CHUNK_HEAD.unpack(f.read(_CHUNK_HEAD.size))
-            compression = f.read(min(clen, 16)).decode("utf-8", "replace")
-            if usize > MAX_CHUNK_BYTES:
-                raise _damaged(p, f"a chunk at byte {pos} announces {usize} uncompressed bytes, more than "
-                                  f"{MAX_CHUNK_BYTES} (no rtctrl chunk is that large)")
-            if clen > 16 or compression not in CHUNK_COMPRESSIONS:
-                raise _damaged(p, f"a chunk at byte {pos} is compressed with {compression!r}, not as rtctrl "
-                                  f"writes ({' or '.join(c or 'none' for c in CHUNK_COMPRESSIONS)})")
-            if compression == "zstd":
-                f.seek(8, 1)                                  # the data's length
-                size = zstandard.frame_content_size(f.read(18))
-                if size not in (-1, usize):
-                    raise _damaged(p, f"a chunk at byte {pos} holds a zstd frame of {size} bytes, not {usize}")
+            if clen > 16:                                 # no compression name is this long: never read it
+                raise _damaged(p, f"a chunk at byte {pos} names its compression in {clen} bytes")
+            compression = f.read(clen).decode("utf-8", "replace")
+            (data_len,) = struct.unpack("<Q", f.read(8))
+            if data_len != length - _CHUNK_HEAD.size - clen - 8:   # its data must be the record's own bytes
+                raise _damaged(p, f"a chunk at byte {pos} claims {data_len} bytes of data in a record of {length}")
+            problem = chunk_problem(usize, compression, data_len, f.read(18))
+            if problem:
+                raise _damaged(p, f"a chunk at byte {pos} {problem}")
+            offsets.add(pos)
         pos += _RECORD_HEAD.size + length
+    return offsets
+
+
+def chunk_problem(usize: int, compression: str, data_len: int, data_head: bytes) -> str:
+    """Why a chunk (``usize`` bytes uncompressed, ``data_len`` bytes of data starting with ``data_head``)
+    is none that rtctrl writes: larger than :data:`MAX_CHUNK_BYTES`, compressed otherwise than with
+    :data:`CHUNK_COMPRESSIONS`, by more than :data:`MAX_CHUNK_RATIO`, or its zstd frame of another size
+    ('' when it could be one). Checked before anything is decompressed."""
+    if usize > MAX_CHUNK_BYTES:
+        return f"announces {usize} uncompressed bytes, more than {MAX_CHUNK_BYTES} (no rtctrl chunk is that large)"
+    if compression not in CHUNK_COMPRESSIONS:
+        return (f"is compressed with {compression[:16]!r}, not as rtctrl writes "
+                f"({' or '.join(c or 'none' for c in CHUNK_COMPRESSIONS)})")
+    if usize > MAX_CHUNK_RATIO * data_len + _RATIO_SLACK:
+        return f"announces {usize} bytes from {data_len} (no recording compresses {MAX_CHUNK_RATIO} to 1)"
+    if compression == "zstd":
+        size = zstandard.frame_content_size(data_head)
+        if size not in (-1, usize):
+            return f"holds a zstd frame of {size} bytes, not {usize}"
+    return ""
 
 
 @contextmanager
@@ -247,9 +288,9 @@ def iter_json_messages(path: str | Path, topics: Iterable[str] | None = None) \
     """(topic, log_time ns, decoded message) of a complete recording, in file order."""
     p = Path(path)
     with open_mcap(p) as f:
-        _complete(f, p)
+        reader, _summary = _checked_reader(f, p)
         with _damage(p, "messages"):
-            for i, (topic, log_time, data) in enumerate(_raw_messages(_reader(f), topics)):
+            for i, (topic, log_time, data) in enumerate(_raw_messages(reader, topics)):
                 yield topic, log_time, _decode_message(p, topic, i, data)
 
 
@@ -262,8 +303,7 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, Any]]:
     """name -> decoded document of every metadata record of a complete recording (see :class:`Recording`)."""
     p = Path(path)
     with open_mcap(p) as f:
-        _complete(f, p)
-        return _read_metadata(_reader(f), p)
+        return _read_metadata(_checked_reader(f, p)[0], p)
 
 
 def read_recording(path: str | Path) -> Recording:
@@ -274,13 +314,10 @@ def read_recording(path: str | Path) -> Recording:
     """
     p = Path(path)
     with open_mcap(p) as f:
-        _complete(f, p)
-        reader = _reader(f)
+        reader, summary = _checked_reader(f, p)
         with _damage(p, "header"):
             library = reader.get_header().library
         metadata = _read_metadata(reader, p)
-        with _damage(p, "summary"):
-            summary = reader.get_summary()
         channels = list(summary.channels.values()) if summary is not None else []
         if summary is not None and not is_rtctrl(channels, metadata):
             topics = ", ".join(sorted({c.topic for c in channels})) or "none"

@@ -33,17 +33,14 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import re
 import struct
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
-import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
@@ -51,11 +48,12 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from rtctrl.errors import RecordingError
+from rtctrl.outfiles import replace_atomically
 from rtctrl.loop.stats import DeadlineStats
 from rtctrl.record import CYCLE_DTYPE
 from rtctrl.recording.analysis import histogram_params
 from rtctrl.recording.codec import records_from_json
-from rtctrl.recording.reader import (DAMAGE, MAGIC, MAX_CHUNK_BYTES, RTCTRL_METADATA, decode_json,
+from rtctrl.recording.reader import (DAMAGE, MAGIC, MAX_CHUNK_BYTES, RTCTRL_METADATA, chunk_problem, decode_json,
                                      decode_metadata_record, one_line, open_mcap)
 from rtctrl.recording.rotation import not_a_regular_file
 from rtctrl.recording.schemas import (CHANNELS, CYCLE_TOPIC, EVENTS_TOPIC, MESSAGE_ENCODING, SCHEMA_ENCODING,
@@ -69,9 +67,6 @@ _KNOWN_OPCODES = {int(op) for op in Opcode}
 _MAX_RECORD = 1 << 30
 #: Chunk fields before its data: start and end time, uncompressed size, CRC, compression length, data length.
 _CHUNK_FIXED = 8 + 8 + 8 + 4 + 4 + 8
-#: what a chunk of an rtctrl recording may be compressed with (no lz4: its frames need not say their size,
-#: so a small hostile chunk could decompress to gigabytes)
-_COMPRESSIONS = {"", "none", "zstd"}
 #: Records the scan can resume at after damage: each verifiable on its own.
 _SYNC = re.compile(b"[%s]" % bytes([Opcode.CHUNK, Opcode.METADATA, Opcode.DATA_END]))
 _SYNC_WINDOW = 1 << 22
@@ -340,14 +335,9 @@ def _chunk_records(body: bytes) -> list[Any]:
     chunk = Chunk.read(stream)
     if len(chunk.data) != len(body) - (_CHUNK_FIXED + len(chunk.compression)):
         raise _CorruptRecord("chunk data length does not match its record length")
-    if chunk.compression not in _COMPRESSIONS:
-        raise _CorruptRecord(f"unknown chunk compression {chunk.compression[:20]!r}")
-    if chunk.uncompressed_size > MAX_CHUNK_BYTES:
-        raise _CorruptRecord(f"chunk announces {chunk.uncompressed_size} uncompressed bytes")
-    if chunk.compression == "zstd":  # the frame's own size, before anything is allocated for it
-        size = zstandard.frame_content_size(chunk.data)
-        if size not in (-1, chunk.uncompressed_size):
-            raise _CorruptRecord(f"zstd frame of {size} bytes in a chunk of {chunk.uncompressed_size}")
+    problem = chunk_problem(chunk.uncompressed_size, chunk.compression, len(chunk.data), chunk.data[:18])
+    if problem:                                        # before anything is allocated for it
+        raise _CorruptRecord(f"chunk {problem}")
     return breakup_chunk(chunk, validate_crc=True)
 
 
@@ -460,20 +450,12 @@ def recover(path: str | Path, out: str | Path | None = None, *, compression: str
             raise RecordingError(f"{dst}: the output {problem}")
         if dst.exists() and not replace:
             raise RecordingError(f"{dst} exists: not replaced (--force replaces it)")
-        try:   # a name of its own beside the output: never the source (rec.mcap.part), never another recover's
-            fd, tmp = tempfile.mkstemp(dir=dst.parent, prefix=f".{dst.name}.", suffix=".part")
-        except OSError as exc:
-            raise RecordingError(f"cannot create a file in {dst.parent}: {exc.strerror or exc}") from None
-        part = Path(tmp)
+        reports: list[RecoveryReport] = []   # a temporary file of its own: never the source, never another's
         try:
-            with os.fdopen(fd, "wb") as out_file:
-                report = _scan(f, src, dst, out_file, _COMPRESSION[compression])
-            os.replace(part, dst)
+            replace_atomically(dst, lambda out: reports.append(_scan(f, src, dst, out, _COMPRESSION[compression])))
         except OSError as exc:  # the output (disk full, ...) or reading the source (I/O error)
             raise RecordingError(f"recovering {src} into {dst} failed: {exc.strerror or exc}") from None
-        finally:
-            part.unlink(missing_ok=True)
-        return report
+        return reports[0]
     finally:
         f.close()
 

@@ -50,9 +50,10 @@ class TelemetryConfig:
                                     "time with a new recording file <stem>-2.mcap, -3 ... that continues the run; "
                                     "0 = never", ge=0, le=100)
     sidecar_grace: float = setting(2.0, unit="s", doc="with the command plane on: the loop brings the robot to "
-                                   "a safe stop when no live sidecar (hence no remote stop) has been seen for this "
-                                   "long: dead, or hung (its heartbeat unchanged); longer than a sidecar's restart "
-                                   "(0.55-0.71 s measured here), so that a restart does not end the run",
+                                   "a safe stop when the sidecar (hence the remote stop) has given no sign of life "
+                                   "for this long: dead, or hung (its heartbeat unchanged); a heartbeat and a "
+                                   "restarted sidecar's return are signs of life. A restart took 0.55-1.74 s here "
+                                   "(1.87-2.37 s beside two CPU hogs: then it may stop the robot)",
                                    gt=0.0, le=10.0)
     commands: bool = setting(False, doc="serve the command plane rtctrl/<name>/cmd/<verb> (off by default; "
                              "restrict who may send with zenoh access control, see config/zenoh-acl.json5); "
