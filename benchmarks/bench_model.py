@@ -14,7 +14,8 @@ Prints, side by side:
   7ee36cb, the revision before issue 12's simulation work; ``--baseline none`` skips it) the same
   runs on REV's tree (``git archive``, benchmarks/baseline.py) in fresh interpreters
   (benchmarks/sim_probe.py), alternating the trees round by round, with the ratio after/before
-  of the medians and the largest difference between the two trees' trajectories.
+  of the medians and the largest difference between the two trees' trajectories (both trees
+  run the work tree's resolved values of the settings whose defaults changed: :data:`SAME_SETTINGS`).
 BLAS is pinned to one thread (threadpoolctl), as in the real-time process.
 
     python benchmarks/bench_model.py [--quick | --full] [--baseline REV|none] [--rounds N] [--simulation]
@@ -48,6 +49,13 @@ import baseline  # noqa: E402  (benchmarks/baseline.py, beside this file)
 SIM_KINDS = (("computed torque", "computed_torque", 30.0), ("default controller (mpc_ha_reference)",
                                                             "mpc_ha_reference", 20.0))
 SIM_PROBE = Path(__file__).resolve().parent / "sim_probe.py"
+#: settings whose defaults changed after 7ee36cb (eae56eb: a coloured disturbance, the design level
+#: and the estimator ``auto``): the before/after runs pass the work tree's resolved values to both
+#: trees, so that both simulate the same disturbance and controller (else the trajectory check
+#: compares two configurations); the default solver changed too (riccati, was cholesky: the same
+#: optimum to round-off), so the default controller differs by ~1e-13
+SAME_SETTINGS = ("disturbance.alpha", "disturbance.alpha_a", "disturbance.alpha_y", "design.a",
+                 "controller.estimator")
 
 
 def _time(fn, args_list, repeat):
@@ -124,12 +132,25 @@ def main() -> int:
     return 0
 
 
-def _probe(tree: Path, kind: str, out: Path) -> dict:
+def _same_settings() -> list[str]:
+    """``key=value`` overrides of :data:`SAME_SETTINGS`: the work tree's default values, resolved."""
+    from rtctrl.assembly import resolved
+
+    cfg = resolved(config.load(None, []))
+    out = []
+    for key in SAME_SETTINGS:
+        section, name = key.split(".")
+        value = getattr(getattr(cfg, section), name)
+        out.append(f"{key}={json.dumps(list(value) if isinstance(value, tuple) else value)}")
+    return out
+
+
+def _probe(tree: Path, kind: str, out: Path, settings: list[str]) -> dict:
     """One timed simulation of ``kind`` on ``tree`` in a fresh interpreter (benchmarks/sim_probe.py)."""
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONSTARTUP", "PYTHONHOME")}
     env.update(baseline.BLAS_ENV, PYTHONPATH=str(tree), PYTHONDONTWRITEBYTECODE="1")
-    subprocess.run([sys.executable, str(SIM_PROBE), "--kind", kind, "--out", str(out), "--root", str(tree)],
-                   env=env, cwd=str(tree), check=True, stdout=subprocess.DEVNULL)
+    subprocess.run([sys.executable, str(SIM_PROBE), "--kind", kind, "--out", str(out), "--root", str(tree),
+                    *(f"--set={s}" for s in settings)], env=env, cwd=str(tree), check=True, stdout=subprocess.DEVNULL)
     with np.load(out) as d:
         res = {"meta": json.loads(str(d["meta"])), "records": d["records"], "position": d["position"]}
     out.unlink()
@@ -197,9 +218,11 @@ def simulation(rounds: int, rev: str | None) -> None:
     if rev is None:
         return
     commit = baseline.resolve(baseline.REPO, rev)
+    settings = _same_settings()
     print(f"\nbefore = {rev} ({commit[:12]}, git archive), after = work tree (uncommitted changes included); "
           f"{rounds} rounds, a fresh interpreter per run, the trees alternating (before/after, after/before, ...), "
-          "BLAS 1 thread; ratio = after/before of the median speeds; paired = median of the per-round ratios")
+          "BLAS 1 thread; ratio = after/before of the median speeds; paired = median of the per-round ratios; "
+          f"both trees with the work tree's {' '.join(settings)} (defaults changed since 7ee36cb)")
     print(f"  {'':40s} {'before CPU':>10s} {'after CPU':>10s} {'ratio':>6s} {'paired':>7s} {'wall ratio':>10s} "
           f"{'max |diff|':>10s}")
     with baseline.exported(baseline.REPO, commit) as old, tempfile.TemporaryDirectory(prefix="rtctrl-sim-") as tmp:
@@ -208,7 +231,7 @@ def simulation(rounds: int, rev: str | None) -> None:
             got: dict[str, list[dict]] = {"before": [], "after": []}
             for r in range(rounds):
                 for which in (("before", "after") if r % 2 == 0 else ("after", "before")):
-                    got[which].append(_probe(trees[which], kind, Path(tmp) / f"{which}{r}.npz"))
+                    got[which].append(_probe(trees[which], kind, Path(tmp) / f"{which}{r}.npz", settings))
 
             def factor(run: dict, key: str) -> float:
                 return run["meta"]["cycles"] * run["meta"]["period"] / run["meta"][key]

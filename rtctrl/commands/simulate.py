@@ -31,15 +31,18 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
 
     if args.duration is not None:
         cfg = with_value(cfg, "loop.duration", args.duration, "--duration")
-    # the plant's modules are imported, and the model's compiled kernels (the plant's integrator,
-    # the model terms) loaded from numba's cache or compiled, before the timed run: a one-off
-    # start-up cost (scipy.signal alone takes 0.5-1.3 s, a cold compile several s), not the speed
-    # of the simulation; printed on its own line
+    # the plant's modules are imported, the configuration's auto values resolved (the disturbance's
+    # mean anisotropy: rtctrl.aniso's import and a Riccati equation, ~15 ms) and the model's compiled
+    # kernels (the plant's integrator, the model terms) loaded from numba's cache or compiled, before
+    # the timed run: a one-off start-up cost (scipy.signal alone takes 0.5-1.3 s, a cold compile
+    # several s), not the speed of the simulation; printed on its own line
     t0 = time.perf_counter()
     import rtctrl.model.disturbance  # noqa: F401
     import sim_hw.plant  # noqa: F401
+    from rtctrl.assembly import resolved
     from rtctrl.model import Robot
 
+    cfg = resolved(cfg)
     robot = Robot(cfg.robot)
     robot.integrator()
     robot.terms(0.0, 0.0, 0.0, 0.0)
