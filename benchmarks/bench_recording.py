@@ -24,7 +24,9 @@ import subprocess
 import sys
 import tempfile
 import time
+import tracemalloc
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -36,6 +38,9 @@ from recording_fixtures import synthetic_records  # noqa: E402
 from test_recording_recover import CHILD  # noqa: E402
 
 from rtctrl.recording import Recorder, cycle_to_json, encode_cycle, read_recording, recover  # noqa: E402
+from rtctrl.recording.codec import CycleDecoder, records_from_json  # noqa: E402
+from rtctrl.recording.reader import iter_json_messages  # noqa: E402
+from rtctrl.recording.schemas import CYCLE_TOPIC  # noqa: E402
 from rtctrl.recording.settings import RecordingConfig  # noqa: E402
 
 RATE = 500.0
@@ -96,6 +101,24 @@ def bench_writer(recs: np.ndarray, tmp: Path) -> Path:
     return keep
 
 
+def _peak(fn) -> tuple[Any, float, int]:
+    """(result, seconds, peak traced bytes) of fn()."""
+    tracemalloc.start()
+    try:
+        t = time.perf_counter()
+        out = fn()
+        dt = time.perf_counter() - t
+        return out, dt, tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def _all_dicts(path: Path) -> np.ndarray:
+    """The cycles the way read_recording made them before CycleDecoder: every message a dict, one
+    conversion at the end."""
+    return records_from_json([m for _t, _ns, m in iter_json_messages(path, [CYCLE_TOPIC])])
+
+
 def bench_read(path: Path, tmp: Path) -> None:
     t = time.perf_counter()
     rec = read_recording(path)
@@ -105,6 +128,15 @@ def bench_read(path: Path, tmp: Path) -> None:
     recover(path, tmp / "rec.mcap")
     dt_rec = time.perf_counter() - t
     print(f"\n3. read_recording {n / dt_read:10.0f} msgs/s   recover {n / dt_rec:10.0f} msgs/s   ({n} messages)")
+    cycles = len(rec.cycles)
+    rec, dt_blocks, peak_blocks = _peak(lambda: read_recording(path))
+    old, dt_dicts, peak_dicts = _peak(lambda: _all_dicts(path))
+    if rec.cycles.tobytes() != old.tobytes():
+        raise SystemExit("read_recording's cycles differ from the one-conversion route's")
+    print(f"   peak memory of reading the cycles (tracemalloc, {cycles} cycles, bytes per cycle): read_recording "
+          f"(CycleDecoder, {CycleDecoder.BLOCK}-message blocks) {peak_blocks / cycles:6.0f} in {dt_blocks:.2f} s; "
+          f"every message a dict, one conversion {peak_dicts / cycles:6.0f} in {dt_dicts:.2f} s "
+          f"(ratio {peak_blocks / peak_dicts:.2f}); the array itself {rec.cycles.itemsize}")
 
 
 def bench_kill(kills: int, tmp: Path, seed: int = 0) -> None:

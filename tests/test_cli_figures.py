@@ -20,7 +20,7 @@ from matplotlib.image import imread
 from recording_fixtures import record_file, synthetic_records
 from rtctrl import config
 from rtctrl.compare import figures
-from rtctrl.compare.runner import ProgressBar
+from rtctrl.compare.runner import RunsProgress
 from rtctrl.model import Robot
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -132,9 +132,42 @@ def test_compare_draws_its_bar_on_a_terminal_only_and_honours_dpi(tmp_path):
     # into a pipe (a log file, CI): nothing at all, not even the final line (test_compare.py runs the CLI so)
     read_end, write_end = os.pipe()
     with os.fdopen(write_end, "w") as stream:
-        bar = ProgressBar(1000, stream)
+        bar = RunsProgress(1000, stream)
         bar.start("mpc")
         bar.finish_run(1000)
+        bar.close()
+    with os.fdopen(read_end) as pipe:
+        assert pipe.read() == ""
+
+
+def test_the_reading_bar_is_drawn_on_a_terminal_only():
+    """rtctrl.progress.ProgressBar as ``stats`` and ``plot`` use it: a total learnt on the way; on a
+    terminal it draws (and ends at 100 %), into a pipe nothing at all."""
+    from rtctrl.progress import ProgressBar
+
+    main, side = pty.openpty()
+    fcntl.ioctl(side, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))   # 100 columns wide
+    with os.fdopen(side, "w") as terminal:
+        bar = ProgressBar(0, terminal, desc="reading", unit="msg")
+        bar.to(4096, 10000)
+        bar.to(10000, 10000)
+        bar.close()
+    shown = b""
+    while True:
+        try:
+            chunk = os.read(main, 4096)
+        except OSError:                      # EIO: the terminal's other end is closed
+            break
+        if not chunk:
+            break
+        shown += chunk
+    os.close(main)
+    shown = shown.decode()
+    assert "reading: 100%" in shown and "10000/10000" in shown
+    read_end, write_end = os.pipe()
+    with os.fdopen(write_end, "w") as stream:
+        bar = ProgressBar(0, stream, desc="reading", unit="msg")
+        bar.to(10000, 10000)
         bar.close()
     with os.fdopen(read_end) as pipe:
         assert pipe.read() == ""

@@ -53,6 +53,7 @@ LAYERS: dict[str, tuple[str, ...]] = {
                    "rtctrl.notify",                           # sd_notify: stdlib only
                    "rtctrl.stop_signals",                     # the stop signals, their mask: stdlib only
                    "rtctrl.outfiles",                         # files written whole or not at all: stdlib only
+                   "rtctrl.progress",                         # progress bars: tqdm only
                    "rtctrl.jit"),                             # numba kernels: imports numba only
     "model":      ("rtctrl.model.*",),
     "drivers":    ("drivers.*",),

@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import tempfile
+from pathlib import Path
 
 import jsonschema
 import numpy as np
@@ -87,6 +89,90 @@ def test_records_from_json_names_missing_field():
     del msg["lateness"]
     with pytest.raises(RecordingError, match="lateness"):
         records_from_json([msg])
+
+
+def _old(message: dict) -> dict:
+    """A message as recordings made before the added fields (seq, command_age) wrote it."""
+    from rtctrl.recording.codec import ADDED_FIELDS
+
+    return {k: v for k, v in message.items() if k not in ADDED_FIELDS}
+
+
+def test_the_decoder_in_blocks_equals_one_conversion_of_all_messages():
+    """CycleDecoder converts block by block (here 7 messages, so 43 messages are 7 blocks, the last
+    short): the same bytes as one records_from_json of all of them; an old recording's seq counts
+    on across the blocks; every error names the message's index in the whole recording."""
+    from rtctrl.recording.codec import CycleDecoder
+
+    messages = [cycle_to_json(r) for r in synthetic_records(43, seed=4)]
+
+    def decoded(msgs):
+        decoder = CycleDecoder()
+        decoder.BLOCK = 7
+        for m in msgs:
+            decoder.append(m)
+        return decoder.array()
+
+    assert decoded(messages).tobytes() == records_from_json(messages).tobytes()
+    assert decoded([]).shape == (0,) and decoded([]).dtype == CYCLE_DTYPE
+    old = [_old(m) for m in messages]
+    back = decoded(old)
+    assert back.tobytes() == records_from_json(old).tobytes()
+    assert back["seq"].tolist() == list(range(43)) and (back["command_age"] == 0).all()
+    broken = [dict(m) for m in messages]
+    del broken[30]["lateness"]                                      # in the fifth block
+    with pytest.raises(RecordingError, match="cycle message 30 has no field 'lateness'"):
+        decoded(broken)
+    broken = [dict(m) for m in messages]
+    broken[22]["u"] = [1.0, 2.0]
+    with pytest.raises(RecordingError, match="cycle message 22: field 'u'"):
+        decoded(broken)
+    with pytest.raises(RecordingError, match="cycle message 15 is not a JSON object"):
+        decoded(messages[:15] + [None] + messages[16:])
+    # an added field that the first block lacks and a later one has: a mixed file, refused as one
+    # conversion refuses it (there: the first message lacks it)
+    with pytest.raises(RecordingError, match="cycle message 9 has the field 'seq' that the messages before it lack"):
+        decoded(old[:9] + messages[9:])
+    with pytest.raises(RecordingError, match="has no field 'seq'"):
+        records_from_json(old[:9] + messages[9:])
+    with pytest.raises(RecordingError, match="cycle message 9 has no field 'seq'"):   # the other way round
+        decoded(messages[:9] + old[9:])
+
+
+def test_a_recording_of_several_decoder_blocks_reads_whole():
+    """A real file of 2.5 blocks of cycles (and events between them) reads back every cycle, in order,
+    with its log time."""
+    from rtctrl.recording import read_recording
+    from rtctrl.recording.codec import CycleDecoder
+
+    n = CycleDecoder.BLOCK * 5 // 2
+    recs = synthetic_records(n, seed=5)
+    events = tuple((float(recs["t_deadline"][i]), "note", f"event {i}", None) for i in (10, n // 2, n - 10))
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "rec.mcap"
+        record_file(path, recs, events=events)
+        rec = read_recording(path)
+    assert len(rec.cycles) == n and len(rec.cycle_log_time) == n and len(rec.events) >= 3
+    assert rec.cycles.tobytes() == records_from_json([cycle_to_json(r) for r in recs]).tobytes()
+    assert (np.diff(rec.cycle_log_time) >= 0).all()
+
+
+def test_reading_reports_its_progress_up_to_the_summary_count():
+    """read_recording's progress: every PROGRESS_EVERY messages and at the end, out of the summary's
+    message count; the last call is every message."""
+    from rtctrl.recording import read_recording
+    from rtctrl.recording.reader import PROGRESS_EVERY
+
+    recs = synthetic_records(PROGRESS_EVERY * 2 + 100, seed=6)
+    calls = []
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "rec.mcap"
+        record_file(path, recs, status=({"t": float(recs["t_deadline"][5]), "state": "run"},))
+        rec = read_recording(path, progress=lambda n, total: calls.append((n, total)))
+        with open(path, "rb") as f:
+            total = make_reader(f).get_summary().statistics.message_count
+    assert total == sum(rec.counts.values()) > len(recs)
+    assert calls == [(PROGRESS_EVERY, total), (2 * PROGRESS_EVERY, total), (total, total)]
 
 
 def test_cycle_schema_covers_dtype_and_rejects_bad_messages():

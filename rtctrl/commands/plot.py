@@ -21,12 +21,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
+    from rtctrl.commands.stats import read_recording_with_progress
     from rtctrl.errors import RecordingError
-    from rtctrl.recording import plot_recording, read_recording
+    from rtctrl.recording import plot_recording
 
     out = Path(args.out) if args.out else Path(args.file).with_suffix(".png")
     if out.exists() and Path(args.file).exists() and os.path.samefile(out, args.file):
         raise RecordingError(f"{out}: the image would replace the recording it is drawn from; give --out")
-    path = plot_recording(read_recording(args.file), out, dpi=args.dpi)
+    path = plot_recording(read_recording_with_progress(args.file), out, dpi=args.dpi)
     print(f"wrote {path}")
     return 0

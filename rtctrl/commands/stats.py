@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from rtctrl.config import Config
+    from rtctrl.recording import Recording
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -87,14 +88,28 @@ def _histogram_lines(h: dict[str, Any], rows: int = 20) -> list[str]:
     return out
 
 
+def read_recording_with_progress(path: str) -> Recording:
+    """:func:`rtctrl.recording.read_recording` of ``path`` with a progress bar on stderr, drawn on a
+    terminal once the read has taken 1 s (an hour at 500 Hz takes about 100 s here; `stats` and
+    `plot`)."""
+    from rtctrl.progress import ProgressBar
+    from rtctrl.recording import read_recording
+
+    bar = ProgressBar(0, desc="reading", unit="msg", delay=1.0)
+    try:
+        return read_recording(path, progress=bar.to)
+    finally:
+        bar.close()
+
+
 def run(args: argparse.Namespace, cfg: Config) -> int:
     """Print the statistics of ``args.file``; a parameter the recording lacks takes the built-in default
     (never ``cfg``'s: the report describes the recorded run)."""
     from rtctrl.config import Config
-    from rtctrl.recording import read_recording, recording_stats
+    from rtctrl.recording import recording_stats
     from rtctrl.recording.codec import json_safe
 
-    s = recording_stats(read_recording(args.file), Config().to_dict())
+    s = recording_stats(read_recording_with_progress(args.file), Config().to_dict())
     if args.json:
         print(json.dumps(json_safe(s), indent=1, allow_nan=False))   # valid JSON: a NaN statistic is null
     else:

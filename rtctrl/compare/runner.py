@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +33,7 @@ import numpy as np
 from rtctrl import assembly
 from rtctrl.metrics import disturbance_window, tracking_metrics
 from rtctrl.outfiles import write_text
+from rtctrl.progress import ProgressBar
 
 if TYPE_CHECKING:
     from rtctrl.aniso.robot_design import RobotDesigns
@@ -67,47 +67,26 @@ class RunOutput:
     wall: float
 
 
-class ProgressBar:
-    """A tqdm progress bar on ``stream`` (stderr) over ``total`` cycles of several runs, drawn only
-    when ``stream`` is a terminal: a redirected stderr (a log file, CI) gets no redraws."""
+class RunsProgress(ProgressBar):
+    """A progress bar over ``total`` cycles of several runs (``compare``), the current run's name
+    beside it; drawn only on a terminal (:mod:`rtctrl.progress`)."""
 
     def __init__(self, total: int, stream: TextIO | None = None) -> None:
-        from tqdm import tqdm
-
-        self.stream = sys.stderr if stream is None else stream
+        super().__init__(max(1, int(total)), stream, desc="compare", unit="cycle")
         self.done = 0
-        self.total = max(1, int(total))
-        self._bar = tqdm(total=self.total, file=self.stream, unit="cycle",
-                         desc="compare", dynamic_ncols=True, leave=True,
-                         disable=not _is_terminal(self.stream))
 
     def start(self, label: str) -> None:
         """Begin the next run (its name is shown next to the bar)."""
-        self._bar.set_postfix_str(label, refresh=True)
+        self.label(label)
 
     def callback(self, base: int) -> Callable[[int, int], None]:
         """A ``progress(k, n)`` for :func:`rtctrl.loop.runner.run` whose cycle 0 is ``base`` overall."""
-        return lambda k, n: self._to(base + k + 1)
+        return lambda k, n: self.to(base + k + 1)
 
     def finish_run(self, cycles: int) -> None:
         """Count one finished run of ``cycles`` cycles."""
         self.done += cycles
-        self._to(self.done)
-
-    def close(self) -> None:
-        """End the bar (its last state stays on the terminal)."""
-        self._bar.close()
-
-    def _to(self, n: int) -> None:
-        self._bar.update(min(n, self.total) - self._bar.n)
-
-
-def _is_terminal(stream: TextIO) -> bool:
-    isatty = getattr(stream, "isatty", None)
-    try:
-        return bool(isatty is not None and isatty())
-    except ValueError:                    # a closed stream
-        return False
+        self.to(self.done)
 
 
 def with_mismatch(cfg: Config, mismatch: dict[str, float] | None = MISMATCH) -> Config:
@@ -209,7 +188,7 @@ def _run_plan(plan: Sequence[tuple[str, Config]], design: RobotDesigns, duration
     bar = None
     if progress:
         total = sum(assembly.run_cycles(c, duration) for _, c in plan)
-        bar = ProgressBar(total, stream)
+        bar = RunsProgress(total, stream)
     outs = []
     for label, c in plan:
         cb = None

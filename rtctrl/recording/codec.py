@@ -11,7 +11,8 @@ of realistic data, dominated by the ~45 float reprs (building the equivalent
 dict and ``json.dumps`` of it: about 26 us; see benchmarks/bench_recording.py).
 
 :func:`cycle_to_json` is the same message as a dict; :func:`records_from_json`
-is the inverse (``null`` -> NaN).
+is the inverse (``null`` -> NaN), :class:`CycleDecoder` the same for a whole recording, a block
+at a time.
 """
 from __future__ import annotations
 
@@ -117,7 +118,8 @@ def json_safe(obj: Any) -> Any:
     return obj
 
 
-def records_from_json(messages: Sequence[Any]) -> np.ndarray:
+def records_from_json(messages: Sequence[Any], *, first: int = 0,
+                      absent: frozenset[str] | None = None) -> np.ndarray:
     """CYCLE_DTYPE array (shape (n,)) of decoded cycle messages, in the given order.
 
     ``null`` floats come back as NaN. A field that recordings made before it existed lack
@@ -126,29 +128,90 @@ def records_from_json(messages: Sequence[Any]) -> np.ndarray:
     :class:`RecordingError` naming the first message that is not a JSON object, lacks a
     field, or holds a value that does not fit its field (wrong type, wrong array length,
     out of range).
+
+    For a recording converted in parts (:class:`CycleDecoder`): ``first`` is the index of
+    ``messages[0]`` in the recording (errors name that index, an old recording's ``seq``
+    counts from it), ``absent`` the added fields the parts before lacked (None: those these
+    messages all lack); a message that has one of them is refused.
     """
     out = np.zeros(len(messages), dtype=CYCLE_DTYPE)
     if not messages:
         return out
     for i, m in enumerate(messages):
         if not isinstance(m, dict):
-            raise RecordingError(f"cycle message {i} is not a JSON object ({type(m).__name__})")
+            raise RecordingError(f"cycle message {first + i} is not a JSON object ({type(m).__name__})")
+    if absent is None:
+        absent = absent_fields(messages)
     for name, ft, _off in _COLUMNS:
-        if name in ADDED_FIELDS and all(name not in m for m in messages):
-            out[name] = np.arange(len(messages)) if name == "seq" else 0
+        if name in absent:
+            late = next((i for i, m in enumerate(messages) if name in m), None)
+            if late is not None:
+                raise RecordingError(f"cycle message {first + late} has the field {name!r} that the "
+                                     "messages before it lack")
+            out[name] = first + np.arange(len(messages)) if name == "seq" else 0
             continue
         try:
             column = [m[name] for m in messages]
         except KeyError:
             i = next(i for i, m in enumerate(messages) if name not in m)
-            raise RecordingError(f"cycle message {i} has no field {name!r}") from None
+            raise RecordingError(f"cycle message {first + i} has no field {name!r}") from None
         try:
             out[name] = _column(column, ft)
         except (TypeError, ValueError, OverflowError):
             i, value = _first_bad(column, ft)
-            raise RecordingError(f"cycle message {i}: field {name!r} = {_short(value)} does not fit "
+            raise RecordingError(f"cycle message {first + i}: field {name!r} = {_short(value)} does not fit "
                                  f"{_kind(ft)}") from None
     return out
+
+
+def absent_fields(messages: Sequence[dict[str, Any]]) -> frozenset[str]:
+    """The :data:`ADDED_FIELDS` that every one of ``messages`` lacks (an old recording's)."""
+    return frozenset(name for name in ADDED_FIELDS if all(name not in m for m in messages))
+
+
+class CycleDecoder:
+    """Decoded cycle messages, appended in file order, to one CYCLE_DTYPE array.
+
+    Converted :data:`BLOCK` messages at a time (:func:`records_from_json`), so reading a long
+    recording holds its array (299 bytes per cycle) rather than its messages as dicts (about
+    4 kB per cycle: an hour at 500 Hz was 7.6 GB). The same array and errors as one
+    :func:`records_from_json` of all the messages; an old recording's missing fields are
+    those its first block lacks.
+    """
+
+    #: messages per conversion
+    BLOCK = 4096
+
+    def __init__(self) -> None:
+        self._pending: list[Any] = []
+        self._blocks: list[np.ndarray] = []
+        self._count = 0
+        self._absent: frozenset[str] | None = None
+
+    def append(self, message: Any) -> None:
+        """Add the next cycle message (raises :class:`RecordingError` as :func:`records_from_json`)."""
+        self._pending.append(message)
+        if len(self._pending) >= self.BLOCK:
+            self._convert()
+
+    def array(self) -> np.ndarray:
+        """Every message appended so far, as one CYCLE_DTYPE array (shape (n,))."""
+        self._convert()
+        if not self._blocks:
+            return np.zeros(0, dtype=CYCLE_DTYPE)
+        if len(self._blocks) > 1:
+            self._blocks = [np.concatenate(self._blocks)]
+        return self._blocks[0]
+
+    def _convert(self) -> None:
+        messages = self._pending
+        if not messages:
+            return
+        self._blocks.append(records_from_json(messages, first=self._count, absent=self._absent))
+        if self._absent is None:
+            self._absent = absent_fields(messages)
+        self._count += len(messages)
+        self._pending = []
 
 
 #: Fields added to CYCLE_DTYPE after recordings were made without them (timing issue: the

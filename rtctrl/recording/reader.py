@@ -17,10 +17,11 @@ import os
 import stat
 import struct
 import zlib
+from array import array
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Iterable, Iterator
+from typing import IO, Any, Callable, Iterable, Iterator
 
 import numpy as np
 import zstandard
@@ -29,7 +30,7 @@ from mcap.reader import McapReader, make_reader
 from mcap.records import Channel
 
 from rtctrl.errors import RecordingError
-from rtctrl.recording.codec import records_from_json
+from rtctrl.recording.codec import CycleDecoder
 from rtctrl.recording.schemas import CHANNELS, CYCLE_TOPIC, EVENTS_TOPIC, STATUS_TOPIC
 
 MAGIC = struct.pack("<8B", 137, 77, 67, 65, 80, 48, 13, 10)
@@ -283,6 +284,16 @@ def _decode_message(p: Path, topic: str, index: int, data: bytes) -> Any:
                              f"{one_line(exc)}) - `rtctrl recover {p}` keeps what is readable") from None
 
 
+@contextmanager
+def _cycle_errors(p: Path) -> Iterator[None]:
+    """A cycle message that does not fit CYCLE_DTYPE (:class:`CycleDecoder`): one RecordingError naming
+    the file."""
+    try:
+        yield
+    except RecordingError as exc:
+        raise RecordingError(f"{p}: {exc} - `rtctrl recover {p}` keeps the messages that decode") from None
+
+
 def iter_json_messages(path: str | Path, topics: Iterable[str] | None = None) \
         -> Iterator[tuple[str, int, Any]]:
     """(topic, log_time ns, decoded message) of a complete recording, in file order."""
@@ -306,9 +317,15 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, Any]]:
         return _read_metadata(_checked_reader(f, p)[0], p)
 
 
-def read_recording(path: str | Path) -> Recording:
+#: messages between two calls of read_recording's ``progress``
+PROGRESS_EVERY = 4096
+
+
+def read_recording(path: str | Path, progress: Callable[[int, int], None] | None = None) -> Recording:
     """Read a complete rtctrl recording.
 
+    ``progress(messages read, messages in the file)`` is called every :data:`PROGRESS_EVERY`
+    messages and at the end (the total is the summary's count, 0 when the file has none).
     Raises :class:`RecordingError` (one line) for a missing, foreign, truncated
     or damaged file, or one whose rtctrl messages do not decode.
     """
@@ -323,19 +340,24 @@ def read_recording(path: str | Path) -> Recording:
             topics = ", ".join(sorted({c.topic for c in channels})) or "none"
             raise RecordingError(f"{p}: not an rtctrl recording (written by {library!r}; no rtctrl channel "
                                  f"or metadata; channels: {topics[:120]})")
-        cycles: list[Any] = []
-        log_times: list[int] = []
+        cycles = CycleDecoder()
+        log_times = array("q")
         rec = Recording(path=p, cycles=np.zeros(0), cycle_log_time=np.zeros(0, dtype=np.int64),
                         metadata=metadata, library=library)
         counts = {CYCLE_TOPIC: 0, EVENTS_TOPIC: 0, STATUS_TOPIC: 0}
+        stats = summary.statistics if summary is not None else None
+        total = stats.message_count if stats is not None else 0
         with _damage(p, "messages"):
-            for topic, log_time, data in _raw_messages(reader, None):
+            for i, (topic, log_time, data) in enumerate(_raw_messages(reader, None)):
+                if progress is not None and i % PROGRESS_EVERY == 0 and i:
+                    progress(i, total)
                 counts[topic] = counts.get(topic, 0) + 1
                 if topic not in CHANNELS:
                     continue  # another tool's channel in an rtctrl file: counted, not decoded
                 msg = _decode_message(p, topic, counts[topic] - 1, data)
                 if topic == CYCLE_TOPIC:
-                    cycles.append(msg)
+                    with _cycle_errors(p):
+                        cycles.append(msg)
                     log_times.append(log_time)
                     continue
                 if not isinstance(msg, dict):
@@ -345,10 +367,10 @@ def read_recording(path: str | Path) -> Recording:
     if summary is None and not is_rtctrl([], metadata) and not any(counts[t] for t in CHANNELS):
         raise RecordingError(f"{p}: not an rtctrl recording (written by {library!r}; no rtctrl channel or "
                              f"metadata)")
-    try:
-        rec.cycles = records_from_json(cycles)
-    except RecordingError as exc:
-        raise RecordingError(f"{p}: {exc} - `rtctrl recover {p}` keeps the messages that decode") from None
+    with _cycle_errors(p):
+        rec.cycles = cycles.array()
+    if progress is not None:
+        progress(sum(counts.values()), total)
     rec.cycle_log_time = np.asarray(log_times, dtype=np.int64)
     rec.counts = counts
     return rec

@@ -12,7 +12,7 @@
 Each run is one task, its result returned to this process as soon as it ends (``on_result``:
 the caller caches it at once, so an interrupted study resumes where it stopped). A run that
 raises is reported (``on_result`` gets the exception, a line goes to stderr) and the others
-go on. A tqdm progress bar is drawn on stderr when it is a terminal. Not RT.
+go on. A progress bar is drawn on stderr when it is a terminal (:mod:`rtctrl.progress`). Not RT.
 """
 from __future__ import annotations
 
@@ -21,15 +21,10 @@ import os
 import sys
 from typing import Any, Callable, Mapping, TextIO
 
+from rtctrl.progress import ProgressBar
+
 #: on_result(key, result or exception)
 ResultCallback = Callable[[str, Any], None]
-
-
-def _bar(total: int, stream: TextIO, progress: bool | None) -> Any:
-    from tqdm import tqdm
-
-    show = stream.isatty() if progress is None else progress
-    return tqdm(total=total, file=stream, disable=not show, unit="run", desc="study", dynamic_ncols=True)
 
 
 def _report(label: str, exc: BaseException, stream: TextIO) -> None:
@@ -49,7 +44,7 @@ def execute_all(fn: Callable[[Any], Any], tasks: Mapping[str, Any], on_result: R
     labels = labels or {}
     if not tasks:
         return {"mode": "none", "workers": 0}
-    bar = _bar(len(tasks), stream, progress)
+    bar = ProgressBar(len(tasks), stream, desc="study", unit="run", show=progress)
     try:
         if workers == 0 and scheduler is None:
             for key, task in tasks.items():
@@ -79,7 +74,7 @@ def _connect(client_type: Any, scheduler: str | None) -> Any:
 
 
 def _on_dask(fn: Callable[[Any], Any], tasks: Mapping[str, Any], on_result: ResultCallback,
-             labels: Mapping[str, str], workers: int | None, scheduler: str | None, bar: Any,
+             labels: Mapping[str, str], workers: int | None, scheduler: str | None, bar: ProgressBar,
              stream: TextIO) -> dict[str, Any]:
     from distributed import Client, LocalCluster, as_completed
 
