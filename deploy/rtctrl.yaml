@@ -5,7 +5,8 @@
 # its memory locked, and the command plane on: the daemon holds the trajectory's end and runs
 # until a `stop` command or `systemctl stop rtctrl`. The unit adds
 #   --set recording.folder=/var/lib/rtctrl/recordings --set design.cache_dir=/var/cache/rtctrl
-# Check it before installing: rtctrl run --config rtctrl.yaml --help (loads it) or
+# Check it before installing: rtctrl config --config rtctrl.yaml list (loads it: exit 2 and one line
+# naming the key when it is wrong) or
 #   python -c "import rtctrl.config as c; c.load('rtctrl.yaml')"
 
 drives:

@@ -92,11 +92,7 @@ def write_text_or_stream(path: str | Path, text: str) -> None:
         _write_all(fd, text.encode())
         return
     target = Path(path)
-    try:
-        mode = target.stat().st_mode
-    except FileNotFoundError:
-        mode = stat.S_IFREG
-    if stat.S_ISREG(mode):
+    if path_kind(target) in ("missing", "file"):
         write_text(target, text)
         return
     fd = os.open(target, os.O_WRONLY | os.O_NONBLOCK)    # ENXIO: a FIFO with no reader
@@ -105,6 +101,30 @@ def write_text_or_stream(path: str | Path, text: str) -> None:
         _write_all(fd, text.encode())
     finally:
         os.close(fd)
+
+
+def path_kind(path: Path) -> str:
+    """What ``path`` is to a writer: ``"missing"`` (nothing there, or below a file), ``"file"`` (a
+    regular file), ``"folder"``, or ``"stream"`` (a device, a FIFO, a socket: never opened as a file,
+    replaced or removed). Raises OSError when it cannot be told (a name too long, a folder that
+    cannot be searched)."""
+    try:
+        mode = path.stat().st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return "missing"
+    if stat.S_ISREG(mode):
+        return "file"
+    return "folder" if stat.S_ISDIR(mode) else "stream"
+
+
+def not_a_regular_file(path: Path) -> str:
+    """Why ``path`` cannot be written as a file ('' when it can: missing, or a regular file)
+    (:func:`path_kind`)."""
+    try:
+        kind = path_kind(path)
+    except OSError as exc:
+        return exc.strerror or type(exc).__name__
+    return {"folder": "is a folder", "stream": "is not a regular file (a device, a FIFO or a socket)"}.get(kind, "")
 
 
 def own_descriptor(path: Path) -> int | None:

@@ -37,6 +37,7 @@ import importlib
 import subprocess
 import sys
 from functools import cache
+import re
 from pathlib import Path
 
 import pytest
@@ -293,6 +294,19 @@ def test_layer_table_is_consistent():
     assert not stale, f"the layer tables name modules that do not exist: {stale}"
     packages = [e[:-2] for entries in LAYERS.values() for e in entries if e.endswith(".*")]
     assert not sorted(set(packages) - known), "LAYERS names packages that do not exist"
+
+
+def test_the_documented_ground_floor_is_the_table_s():
+    """README's floor picture and docs/development.md's layering table name every ground-floor module
+    of LAYERS (and no other module of rtctrl/ as ground floor)."""
+    ground = {m.split(".")[-1] for m in LAYERS["vocabulary"] if m != "rtctrl"}
+    readme = (REPO / "README.md").read_text()
+    picture = readme[readme.index("\n ground ") + 1:]
+    picture = picture[:picture.index("```")]
+    assert set(re.findall(r"\w+", picture.split(":")[0])) - {"ground"} == ground
+    dev = (REPO / "docs" / "development.md").read_text()
+    row = next(line for line in dev.splitlines() if line.startswith("| ground floor:"))
+    assert set(re.findall(r"`(?:rtctrl/)?(\w+)\.py`", row)) == ground
 
 
 def test_layering():

@@ -10,8 +10,7 @@ import os
 from pathlib import Path
 from typing import Callable, TypeVar
 
-from rtctrl.outfiles import own_descriptor
-from rtctrl.recording.rotation import not_a_regular_file
+from rtctrl.outfiles import not_a_regular_file, own_descriptor, path_kind
 
 _N = TypeVar("_N", int, float)
 
@@ -63,11 +62,14 @@ def output_stream(text: str) -> Path:
     path = _named(text, "file")
     if own_descriptor(path) is not None:                   # /dev/stdout, /dev/fd/3 ...: whatever they lead to
         return path
-    problem = not_a_regular_file(path)
-    if problem.startswith("is not a regular file"):        # a device, a FIFO, a socket: written as a stream
+    try:
+        kind = path_kind(path)
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"{path}: {exc.strerror or exc}; give a file name") from None
+    if kind == "stream":                                   # a device, a FIFO, a socket: written as a stream
         return path
-    if problem:
-        raise argparse.ArgumentTypeError(f"{path}: {problem}; give a file name")
+    if kind == "folder":
+        raise argparse.ArgumentTypeError(f"{path}: is a folder; give a file name")
     return _in_a_folder(path)
 
 

@@ -35,7 +35,7 @@ Stopping and exit codes:
 * the run ended (completed or stopped) but lost data or its remote stop path on the
   way (the recorder failed, e.g. a full disk; a sidecar died and was restarted; records
   were dropped; the zenoh or the Foxglove part failed; the ``--summary-json`` file could not be written:
-  nothing of it is left): one line ``rtctrl: run ended with data_lost ...`` (``rtctrl: cannot write the
+  a file keeps nothing of it, a stream such as a FIFO may have taken part of the text): one line ``rtctrl: run ended with data_lost ...`` (``rtctrl: cannot write the
   summary ...``) on stderr; exit 4. A safety stop keeps exit 3.
 
 With the command plane (``telemetry.commands: true``) the start is the same
@@ -235,7 +235,7 @@ def _start_sidecar(args: argparse.Namespace, cfg: Config, controller: Controller
         return None, None
     from rtctrl.errors import ConfigError
     from rtctrl.recording import host_info, recording_path
-    from rtctrl.recording.rotation import not_a_regular_file
+    from rtctrl.outfiles import not_a_regular_file
     from rtctrl.telemetry.sidecar import Sidecar
 
     path = recording_path(cfg.recording, args.record) if record else None

@@ -26,7 +26,7 @@ from typing import IO, Any, Callable, Iterable, Iterator
 import numpy as np
 import zstandard
 from mcap.exceptions import McapError
-from mcap.reader import McapReader, make_reader
+from mcap.reader import McapReader, NonSeekingReader, make_reader
 from mcap.records import Channel
 
 from rtctrl.errors import RecordingError
@@ -271,7 +271,14 @@ class Recording:
     library: str = ""
 
 
-def _raw_messages(reader: McapReader, topics: Iterable[str] | None) -> Iterator[tuple[str, int, bytes]]:
+def _raw_messages(f: IO[bytes], topics: Iterable[str] | None) -> Iterator[tuple[str, int, bytes]]:
+    """(topic, log time ns, data) of the messages in file order, streamed a chunk at a time by a
+    non-seeking reader from the start of the (checked: :func:`_checked_reader`) file. Not the seeking
+    reader's ``iter_messages(log_time_order=False)``: mcap 1.6 queues every chunk index before the
+    first chunk's messages, so it decompresses the whole file before yielding (1.3 kB held per
+    message: an hour's recording in memory)."""
+    f.seek(0)
+    reader = NonSeekingReader(f, validate_crcs=True)
     for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
         yield channel.topic, message.log_time, message.data
 
@@ -301,7 +308,7 @@ def iter_json_messages(path: str | Path, topics: Iterable[str] | None = None) \
     with open_mcap(p) as f:
         reader, _summary = _checked_reader(f, p)
         with _damage(p, "messages"):
-            for i, (topic, log_time, data) in enumerate(_raw_messages(reader, topics)):
+            for i, (topic, log_time, data) in enumerate(_raw_messages(f, topics)):
                 yield topic, log_time, _decode_message(p, topic, i, data)
 
 
@@ -348,7 +355,7 @@ def read_recording(path: str | Path, progress: Callable[[int, int], None] | None
         stats = summary.statistics if summary is not None else None
         total = stats.message_count if stats is not None else 0
         with _damage(p, "messages"):
-            for i, (topic, log_time, data) in enumerate(_raw_messages(reader, None)):
+            for i, (topic, log_time, data) in enumerate(_raw_messages(f, None)):
                 if progress is not None and i % PROGRESS_EVERY == 0 and i:
                     progress(i, total)
                 counts[topic] = counts.get(topic, 0) + 1

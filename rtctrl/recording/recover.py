@@ -48,14 +48,13 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from rtctrl.errors import RecordingError
-from rtctrl.outfiles import replace_atomically
+from rtctrl.outfiles import not_a_regular_file, replace_atomically
 from rtctrl.loop.stats import DeadlineStats
 from rtctrl.record import CYCLE_DTYPE
 from rtctrl.recording.analysis import histogram_params
 from rtctrl.recording.codec import records_from_json
 from rtctrl.recording.reader import (DAMAGE, MAGIC, MAX_CHUNK_BYTES, RTCTRL_METADATA, chunk_problem, decode_json,
                                      decode_metadata_record, one_line, open_mcap)
-from rtctrl.recording.rotation import not_a_regular_file
 from rtctrl.recording.schemas import (CHANNELS, CYCLE_TOPIC, EVENTS_TOPIC, MESSAGE_ENCODING, SCHEMA_ENCODING,
                                       STATUS_TOPIC)
 from rtctrl.recording.writer import LIBRARY, PROFILE, encode_metadata

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import os
 import re
-import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Mapping
@@ -57,20 +56,6 @@ def resolve_folder(folder: str | Path, env: Mapping[str, str] | None = None) -> 
     :func:`state_directory`."""
     path = Path(os.path.expanduser(str(folder)))
     return path if path.is_absolute() else state_directory(env) / path
-
-
-def not_a_regular_file(path: Path) -> str:
-    """Why ``path`` cannot be written as a file ('' when it can: missing, or a regular file). A folder,
-    a device (/dev/full), a FIFO or a socket is never opened for writing, replaced or removed."""
-    try:
-        mode = path.stat().st_mode
-    except (FileNotFoundError, NotADirectoryError):   # nothing there (making it then says what is wrong)
-        return ""
-    except OSError as exc:
-        return exc.strerror or type(exc).__name__
-    if stat.S_ISREG(mode):
-        return ""
-    return "is a folder" if stat.S_ISDIR(mode) else "is not a regular file (a device, a FIFO or a socket)"
 
 
 def free_sibling(first: Path, tag: str) -> Path:

@@ -53,10 +53,10 @@ from mcap.writer import CompressionType, Writer
 from rtctrl.record import SolverStatus
 from rtctrl.errors import RecordingError
 from rtctrl.loop.stats import DEFAULT_BIN_WIDTH, DEFAULT_HIST_MAX, DeadlineStats
+from rtctrl.outfiles import not_a_regular_file
 from rtctrl.recording.codec import SCALAR_INDEX, encode_values, flat_values
 from rtctrl.recording.host import host_info
-from rtctrl.recording.rotation import (apply_retention, family_regex, not_a_regular_file, resolve_folder,
-                                      segment_path)
+from rtctrl.recording.rotation import apply_retention, family_regex, resolve_folder, segment_path
 from rtctrl.recording.schemas import (CHANNELS, CYCLE_TOPIC, EVENTS_TOPIC, LOG_TOPIC, MESSAGE_ENCODING,
                                       SCHEMA_ENCODING, STATUS_TOPIC)
 from rtctrl.recording.settings import RecordingConfig
