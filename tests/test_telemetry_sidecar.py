@@ -407,3 +407,50 @@ def test_untaken_commands_expire_unexecuted_and_a_full_mailbox_is_busy(zopen):
         assert len(chan.replies) == MAILBOX and chan.replies.dropped == 0   # each answered "expired"
     finally:
         chan.close()
+
+
+def test_the_sidecar_beats_before_its_first_batch_and_within_long_batches(tmp_path):
+    """Where the sidecar's heartbeat advances (the loop's sign of its life: issue of a restarted,
+    niced sidecar whose first backlog batch outlasted the grace): once per pass of its main loop
+    *before* the pass's batch, and every _BEAT_RECORDS records written inside a batch. A real
+    consumer (recording to a file, telemetry off) on a real channel; its ``step`` is wrapped only to
+    note the heartbeat when the first batch begins."""
+    from rtctrl import config
+    from rtctrl.record import new_records
+    from rtctrl.recording import read_recording
+    from rtctrl.telemetry import sidecar as sc
+    from rtctrl.telemetry.ring import Channel
+
+    cfg = config.load(None, ["telemetry.enabled=false"])
+    setup = sc._Setup(telemetry=cfg.telemetry, recording=cfg.recording, record_path=tmp_path / "r.mcap",
+                      config_doc=cfg.to_dict(), run_info={}, hist_bin=cfg.loop.hist_bin,
+                      hist_max=cfg.loop.hist_max, loop_cpu=None)
+    n = 2 * sc._BATCH + 76
+    chan = Channel.create(records=4 * sc._BATCH)
+    try:
+        consumer = sc._Consumer(chan, setup)
+        recs = new_records(n)
+        recs["cycle"] = np.arange(n)
+        for rec in recs[: sc._BATCH]:
+            assert chan.records.push(rec)
+        before = chan.get("heartbeat")
+        assert consumer.step() == sc._BATCH                     # one full batch of the backlog
+        assert chan.get("heartbeat") - before == sc._BATCH // sc._BEAT_RECORDS
+        for rec in recs[sc._BATCH:]:
+            assert chan.records.push(rec)
+        chan.set("closed", 1)                                   # the loop has ended: drain and stop
+        seen: list[int] = []
+        step = consumer.step
+
+        def noted() -> int:
+            seen.append(chan.get("heartbeat"))
+            return step()
+        consumer.step = noted  # type: ignore[method-assign]
+        start = chan.get("heartbeat")
+        sc._consume(chan, consumer, [], os.getppid())
+        assert seen[0] == start + 1                             # beaten before the first batch
+        assert seen[1] == seen[0] + sc._BATCH // sc._BEAT_RECORDS + 1   # the batch's beats, the pass's
+        consumer.finish()
+    finally:
+        chan.close()
+    assert len(read_recording(tmp_path / "r.mcap").cycles) == n
