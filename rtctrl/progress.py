@@ -21,16 +21,17 @@ class ProgressBar:
     """A bar over ``total`` ``unit``s named ``desc`` on ``stream`` (default stderr).
 
     ``show`` None = only on a terminal; ``delay`` s: drawn only once the work has taken that long
-    (a quick job leaves no line). ``total`` 0 = not known yet (:meth:`to` may give it).
+    (a quick job leaves no line); ``unit_scale``: k, M, G prefixes (bytes). ``total`` 0 = not known
+    yet (:meth:`to` may give it).
     """
 
     def __init__(self, total: int, stream: TextIO | None = None, *, desc: str, unit: str,
-                 show: bool | None = None, delay: float = 0.0) -> None:
+                 show: bool | None = None, delay: float = 0.0, unit_scale: bool = False) -> None:
         from tqdm import tqdm
 
         self.stream = sys.stderr if stream is None else stream
         self._bar = tqdm(total=max(0, int(total)) or None, file=self.stream, unit=unit, desc=desc,
-                         dynamic_ncols=True, leave=True, delay=delay,
+                         dynamic_ncols=True, leave=True, delay=delay, unit_scale=unit_scale,
                          disable=not (is_terminal(self.stream) if show is None else show))
 
     @property

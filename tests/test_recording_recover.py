@@ -128,8 +128,12 @@ def test_corrupt_chunk_is_left_out(intact, tmp_path):
 
 def test_recover_intact_file_keeps_everything(intact, tmp_path):
     path, recs = intact
-    report = recover(path, tmp_path / "all.mcap")
+    calls: list[tuple[int, int]] = []
+    report = recover(path, tmp_path / "all.mcap", progress=lambda done, total: calls.append((done, total)))
     assert report.complete and report.last_cycle == int(recs["cycle"][-1])
+    size = path.stat().st_size                  # progress: after every chunk, in bytes of the source
+    assert len(calls) == report.chunks > 1 and {t for _, t in calls} == {size}
+    assert all(a < b for (a, _), (b, _) in zip(calls, calls[1:])) and calls[-1][0] <= size
     msgs, _ = _check_valid(tmp_path / "all.mcap")
     assert msgs == _messages(path)[0]
 

@@ -21,9 +21,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
+    from rtctrl.progress import ProgressBar
     from rtctrl.recording.recover import recover
 
-    report = recover(args.file, args.out, compression=cfg.recording.compression, replace=args.force)
+    bar = ProgressBar(0, desc="recovering", unit="B", unit_scale=True, delay=1.0)   # a terminal, a long file
+    try:
+        report = recover(args.file, args.out, compression=cfg.recording.compression, replace=args.force,
+                         progress=bar.to)
+    finally:
+        bar.close()
     print(report.line())
     for line in report.details():  # what was left out or rebuilt, one line each
         print(line)

@@ -35,8 +35,9 @@ Stopping and exit codes:
 * the run ended (completed or stopped) but lost data or its remote stop path on the
   way (the recorder failed, e.g. a full disk; a sidecar died and was restarted; records
   were dropped; the zenoh or the Foxglove part failed; the ``--summary-json`` file could not be written:
-  a file keeps nothing of it, a stream such as a FIFO may have taken part of the text): one line ``rtctrl: run ended with data_lost ...`` (``rtctrl: cannot write the
-  summary ...``) on stderr; exit 4. A safety stop keeps exit 3.
+  a file keeps nothing of it, a stream such as a FIFO may have taken part of the text): one line
+  ``rtctrl: run ended with data_lost ...`` (``rtctrl: cannot write the summary ...``) on stderr;
+  exit 4. A safety stop keeps exit 3.
 
 With the command plane (``telemetry.commands: true``) the start is the same
 (drives enabled, trajectory running), but the loop ends only at ``stop`` or a

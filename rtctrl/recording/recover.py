@@ -38,7 +38,7 @@ import struct
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Callable
 
 import numpy as np
 from mcap.data_stream import ReadDataStream
@@ -428,9 +428,10 @@ _COMPRESSION = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 
 
 def recover(path: str | Path, out: str | Path | None = None, *, compression: str = "zstd",
-            replace: bool = False) -> RecoveryReport:
+            replace: bool = False, progress: Callable[[int, int], None] | None = None) -> RecoveryReport:
     """Rewrite the readable part of ``path`` as a complete MCAP file ``out`` (default :func:`default_output`),
-    written beside it under a temporary name and renamed into place at the end.
+    written beside it under a temporary name and renamed into place at the end. ``progress(bytes read,
+    bytes of the file)`` is called after every chunk.
 
     Raises :class:`RecordingError` (one line) when ``path`` is missing, not MCAP,
     holds nothing recoverable or nothing of rtctrl, or ``out`` is ``path``, is not a regular
@@ -451,7 +452,8 @@ def recover(path: str | Path, out: str | Path | None = None, *, compression: str
             raise RecordingError(f"{dst} exists: not replaced (--force replaces it)")
         reports: list[RecoveryReport] = []   # a temporary file of its own: never the source, never another's
         try:
-            replace_atomically(dst, lambda out: reports.append(_scan(f, src, dst, out, _COMPRESSION[compression])))
+            replace_atomically(dst, lambda out: reports.append(_scan(f, src, dst, out, _COMPRESSION[compression],
+                                                                     progress)))
         except OSError as exc:  # the output (disk full, ...) or reading the source (I/O error)
             raise RecordingError(f"recovering {src} into {dst} failed: {exc.strerror or exc}") from None
         return reports[0]
@@ -459,8 +461,8 @@ def recover(path: str | Path, out: str | Path | None = None, *, compression: str
         f.close()
 
 
-def _scan(f: IO[bytes], src: Path, dst: Path, out_file: IO[bytes], compression: CompressionType) \
-        -> RecoveryReport:
+def _scan(f: IO[bytes], src: Path, dst: Path, out_file: IO[bytes], compression: CompressionType,
+          progress: Callable[[int, int], None] | None) -> RecoveryReport:
     f.seek(0, 2)
     size = f.tell()
     rw = _Rewriter(out_file, compression)
@@ -528,6 +530,8 @@ def _scan(f: IO[bytes], src: Path, dst: Path, out_file: IO[bytes], compression: 
         elif isinstance(record, list):
             rw.messages_of(record, f"chunk at byte {pos}")
             report.chunks += 1
+            if progress is not None:
+                progress(end, size)
         pos = end
     report.bytes_used = pos
     if not rw.started:
