@@ -612,3 +612,141 @@ def test_a_chunk_hidden_in_another_record_and_indexed_in_the_summary_is_refused(
     path.write_bytes(MAGIC + head + footer + struct.pack("<I", crc) + MAGIC)
     with pytest.raises(RecordingError, match=f"indexes a chunk at byte {start}"):
         read_recording(path)
+
+
+# ------------------------------------------------------- only the checked chunks, one at a time
+def _built(path: Path, data_items: list, *, gap: tuple = (), summary_extra: tuple = ()) -> None:
+    """A complete MCAP file: a header, ``data_items`` (records or raw bytes), DataEnd, ``gap`` (records
+    between the data section and the summary), then a summary (``summary_extra``, schema, channel,
+    statistics and the index of the data section's chunks) with its CRC. Built after a review's files."""
+    import zlib
+
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, ChunkIndex, DataEnd, Header, Statistics
+
+    b = RecordBuilder()
+    Header(profile="rtctrl", library="hostile").write(b)
+    offsets = {}
+    for k, item in enumerate(data_items):
+        offsets[k] = len(MAGIC) + b.count
+        b.write(item) if isinstance(item, bytes) else item.write(b)
+    DataEnd(data_section_crc=0).write(b)
+    for item in gap:
+        item.write(b)
+    summary_start = len(MAGIC) + b.count
+    for item in (*summary_extra, _SCHEMA, _CHANNEL):
+        item.write(b)
+    chunks = [k for k, item in enumerate(data_items) if isinstance(item, Chunk)]
+    Statistics(message_count=0, schema_count=1, channel_count=1, attachment_count=0, metadata_count=0,
+               chunk_count=len(chunks), message_start_time=0, message_end_time=0, channel_message_counts={}).write(b)
+    for k in chunks:
+        c = data_items[k]
+        ChunkIndex(message_start_time=0, message_end_time=0, chunk_start_offset=offsets[k],
+                   chunk_length=9 + 8 * 3 + 4 + 4 + len(c.compression) + 8 + len(c.data), message_index_offsets={},
+                   message_index_length=0, compression=c.compression, compressed_size=len(c.data),
+                   uncompressed_size=c.uncompressed_size).write(b)
+    head = b.end()
+    footer = struct.pack("<BQQQ", 0x02, 20, summary_start, 0)
+    path.write_bytes(MAGIC + head + footer + struct.pack("<I", zlib.crc32(head[summary_start - len(MAGIC):] + footer))
+                     + MAGIC)
+
+
+def _chunk(records: list, usize: int | None = None):
+    """A zstd chunk of ``records``; with ``usize`` instead one unknown record of that many zero bytes
+    (a bomb: a few kB on disk)."""
+    import zlib
+
+    import zstandard
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk
+
+    if usize is None:
+        rb = RecordBuilder()
+        for rec in records:
+            rec.write(rb)
+        raw = rb.end()
+    else:
+        raw = struct.pack("<BQ", 0x80, usize - 9) + b"\0" * (usize - 9)
+    return Chunk(message_start_time=0, message_end_time=0, uncompressed_size=len(raw), uncompressed_crc=zlib.crc32(raw),
+                 compression="zstd", data=zstandard.ZstdCompressor(level=19).compress(raw))
+
+
+def _cycle(i: int):
+    from mcap.records import Message
+    from rtctrl.recording import encode_cycle
+
+    rec = synthetic_records(i + 1, seed=3)[i]
+    return Message(channel_id=1, sequence=i, log_time=1000 + i, publish_time=1000 + i, data=encode_cycle(rec))
+
+
+def _schema_and_channel():
+    from mcap.records import Channel, Schema
+    from rtctrl.recording.schemas import CYCLE_SCHEMA, MESSAGE_ENCODING, SCHEMA_ENCODING
+
+    return (Schema(id=1, name="rtctrl.Cycle", encoding=SCHEMA_ENCODING, data=json.dumps(CYCLE_SCHEMA).encode()),
+            Channel(id=1, schema_id=1, topic=CYCLE_TOPIC, message_encoding=MESSAGE_ENCODING, metadata={}))
+
+
+_SCHEMA, _CHANNEL = _schema_and_channel()
+
+
+@pytest.fixture
+def decompressed(monkeypatch) -> list[int]:
+    """The sizes of every zstd decompression (the mcap library's and ours) while the test runs."""
+    import zstandard
+
+    sizes: list[int] = []
+    real = zstandard.decompress
+
+    def noted(data: bytes, max_output_size: int = 0) -> bytes:
+        sizes.append(max_output_size)
+        return real(data, max_output_size)
+    monkeypatch.setattr(zstandard, "decompress", noted)
+    return sizes
+
+
+def test_no_chunk_outside_the_checked_ones_is_ever_decompressed(tmp_path, decompressed):
+    """A review (18 Dec) found that streaming the file with mcap's non-seeking reader decompressed
+    chunks the checks never saw: a 64 MiB chunk between the data section's end and the summary, or one
+    hidden in an unknown record's body and exposed by a schema record whose fields run past its
+    declared length (each a 34 kB file: 833 MB for a 400 MiB one); and (before too) a chunk inside
+    the summary section. Now only the summary's indexed chunks are decompressed, or the file refused."""
+    from mcap.data_stream import RecordBuilder
+
+    from rtctrl.recording.reader import MAX_CHUNK_BYTES
+
+    good = [_chunk([_SCHEMA, _CHANNEL, *[_cycle(i) for i in range(5)]]),
+            _chunk([_SCHEMA, _CHANNEL, *[_cycle(i) for i in range(5, 10)]])]
+    bomb = _chunk([], usize=64 << 20)
+    rb = RecordBuilder()
+    bomb.write(rb)
+    inner = rb.end()
+    unknown = struct.pack("<BQ", 0x80, 7 + len(inner)) + b"\0" * 7 + inner     # the bomb in an unknown record
+    schema = struct.pack("<BQ", 0x03, 14) + struct.pack("<HII", 9, 0, 0) + struct.pack("<I", 9 + 7)
+    _built(tmp_path / "gap.mcap", good, gap=(bomb,))
+    _built(tmp_path / "overrun.mcap", [*good, schema + unknown])   # the schema's data swallows the next header
+    for name in ("gap.mcap", "overrun.mcap"):
+        decompressed.clear()
+        rec = read_recording(tmp_path / name)
+        assert rec.cycles["cycle"].tolist() == synthetic_records(10, seed=3)["cycle"].tolist(), name
+        assert len(decompressed) == 2 and max(decompressed) <= MAX_CHUNK_BYTES, (name, decompressed)
+    _built(tmp_path / "summary.mcap", good, summary_extra=(bomb,))
+    decompressed.clear()
+    with pytest.raises(RecordingError, match="a chunk in the summary section"):
+        read_recording(tmp_path / "summary.mcap")
+    assert decompressed == []
+
+
+def test_messages_stream_one_chunk_at_a_time_in_file_order(base, decompressed):
+    """The first message comes after one chunk's decompression, not the whole file's (mcap 1.6's
+    file-order iterator decompressed every chunk before its first message: 1.3 kB held per message);
+    the messages are the mcap library's, in file order."""
+    chunks = _summary(base).statistics.chunk_count
+    assert chunks > 3
+    stream = iter_json_messages(base)
+    first = next(stream)
+    assert len(decompressed) == 1
+    rest = list(stream)
+    assert len(decompressed) == chunks
+    assert [(t, json.dumps(m)) for t, _ns, m in [first, *rest]] == \
+        [(t, json.dumps(json.loads(d))) for t, d in _messages(base)]

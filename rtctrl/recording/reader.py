@@ -8,7 +8,8 @@ exception. Chunk CRCs are checked, and the summary's CRC (a damaged chunk index 
 otherwise drop or repeat whole chunks unnoticed). Before any chunk is decompressed, every
 chunk header of the data section is checked: at most :data:`MAX_CHUNK_BYTES` uncompressed,
 and compressed as rtctrl writes (zstd or none), so that a small hostile file cannot make the
-reader allocate gigabytes (a decompression bomb).
+reader allocate gigabytes (a decompression bomb); only those chunks are ever decompressed (the
+ones the summary indexes, in file order), one at a time, and the summary section may hold none.
 """
 from __future__ import annotations
 
@@ -26,8 +27,10 @@ from typing import IO, Any, Callable, Iterable, Iterator
 import numpy as np
 import zstandard
 from mcap.exceptions import McapError
-from mcap.reader import McapReader, NonSeekingReader, make_reader
-from mcap.records import Channel
+from mcap.data_stream import ReadDataStream
+from mcap.reader import McapReader, make_reader
+from mcap.records import Channel, Chunk, Message
+from mcap.stream_reader import breakup_chunk
 
 from rtctrl.errors import RecordingError
 from rtctrl.recording.codec import CycleDecoder
@@ -124,19 +127,23 @@ def _complete(f: IO[bytes], p: Path) -> set[int]:
     return chunks
 
 
-def _checked_reader(f: IO[bytes], p: Path) -> tuple[McapReader, Any]:
-    """(the mcap reader, its summary or None) of a complete file (:func:`_complete`) whose summary indexes
-    no chunk but the checked ones: the reader seeks to the indexed offsets, so a chunk hidden in another
-    record's body and indexed there would escape the check."""
+def _checked_reader(f: IO[bytes], p: Path) -> tuple[McapReader, Any, list[int]]:
+    """(the mcap reader, its summary or None, the offsets of the chunks to read in file order) of a
+    complete file (:func:`_complete`). The chunks are those the summary indexes (every one of them a
+    checked chunk of the data section: an index pointing elsewhere, e.g. at a chunk hidden in another
+    record's body, is refused), or without a summary the data section's checked chunks; nothing else
+    of the file is ever decompressed (:func:`_raw_messages`)."""
     chunks = _complete(f, p)
     reader = _reader(f)
     with _damage(p, "summary"):
         summary = reader.get_summary()
-    for index in summary.chunk_indexes if summary is not None else ():
+    if summary is None:
+        return reader, None, sorted(chunks)
+    for index in summary.chunk_indexes:
         if index.chunk_start_offset not in chunks:
             raise _damaged(p, f"the summary indexes a chunk at byte {index.chunk_start_offset} that the data "
                               "section does not hold")
-    return reader, summary
+    return reader, summary, sorted({index.chunk_start_offset for index in summary.chunk_indexes})
 
 
 def _damaged(p: Path, what: str) -> RecordingError:
@@ -145,10 +152,17 @@ def _damaged(p: Path, what: str) -> RecordingError:
 
 def _check_summary(f: IO[bytes], p: Path, start: int, footer: int, crc: int) -> None:
     """The summary section's CRC: over its bytes and the footer's fields before the CRC (MCAP spec);
-    0 = not computed by the writer."""
+    0 = not computed by the writer. No chunk in it (the mcap reader would decompress it)."""
     end = footer + len(_FOOTER_HEAD) + 16
     if not len(MAGIC) <= start <= footer:
         raise _damaged(p, f"summary start {start} outside the file")
+    pos = start                                       # the mcap reader parses (decompresses) whatever is there
+    while pos + _RECORD_HEAD.size <= footer:
+        f.seek(pos)
+        opcode, length = _RECORD_HEAD.unpack(f.read(_RECORD_HEAD.size))
+        if opcode == _OP_CHUNK:
+            raise _damaged(p, f"a chunk in the summary section at byte {pos}")
+        pos += _RECORD_HEAD.size + length
     if crc == 0:
         return
     f.seek(start)
@@ -271,16 +285,29 @@ class Recording:
     library: str = ""
 
 
-def _raw_messages(f: IO[bytes], topics: Iterable[str] | None) -> Iterator[tuple[str, int, bytes]]:
-    """(topic, log time ns, data) of the messages in file order, streamed a chunk at a time by a
-    non-seeking reader from the start of the (checked: :func:`_checked_reader`) file. Not the seeking
-    reader's ``iter_messages(log_time_order=False)``: mcap 1.6 queues every chunk index before the
-    first chunk's messages, so it decompresses the whole file before yielding (1.3 kB held per
-    message: an hour's recording in memory)."""
-    f.seek(0)
-    reader = NonSeekingReader(f, validate_crcs=True)
-    for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
-        yield channel.topic, message.log_time, message.data
+def _raw_messages(f: IO[bytes], summary: Any, chunks: list[int],
+                  topics: Iterable[str] | None) -> Iterator[tuple[str, int, bytes]]:
+    """(topic, log time ns, data) of the messages of the chunks at the byte offsets ``chunks`` (checked:
+    :func:`_checked_reader`), in that order, one chunk decompressed at a time (its CRC checked). Not the
+    mcap reader's ``iter_messages(log_time_order=False)``: mcap 1.6 queues every chunk index before
+    the first chunk's messages, so it decompresses the whole file before the first message (1.3 kB
+    held per message: an hour's recording in memory); and not its non-seeking reader, which would
+    read what the checks never saw (records after the data section, a chunk exposed by a record
+    whose fields run past its length). Channels: the summary's, and those the chunks define."""
+    wanted = None if topics is None else set(topics)
+    channels: dict[int, Channel] = dict(summary.channels) if summary is not None else {}
+    for offset in chunks:
+        f.seek(offset + _RECORD_HEAD.size)
+        for record in breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True):
+            if isinstance(record, Channel):
+                channels.setdefault(record.id, record)
+            elif isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is None:
+                    raise McapError(f"a message in the chunk at byte {offset} is on channel {record.channel_id}, "
+                                    "which no channel record defines")
+                if wanted is None or channel.topic in wanted:
+                    yield channel.topic, record.log_time, record.data
 
 
 def _decode_message(p: Path, topic: str, index: int, data: bytes) -> Any:
@@ -306,9 +333,9 @@ def iter_json_messages(path: str | Path, topics: Iterable[str] | None = None) \
     """(topic, log_time ns, decoded message) of a complete recording, in file order."""
     p = Path(path)
     with open_mcap(p) as f:
-        reader, _summary = _checked_reader(f, p)
+        _, summary, chunks = _checked_reader(f, p)
         with _damage(p, "messages"):
-            for i, (topic, log_time, data) in enumerate(_raw_messages(f, topics)):
+            for i, (topic, log_time, data) in enumerate(_raw_messages(f, summary, chunks, topics)):
                 yield topic, log_time, _decode_message(p, topic, i, data)
 
 
@@ -338,7 +365,7 @@ def read_recording(path: str | Path, progress: Callable[[int, int], None] | None
     """
     p = Path(path)
     with open_mcap(p) as f:
-        reader, summary = _checked_reader(f, p)
+        reader, summary, chunks = _checked_reader(f, p)
         with _damage(p, "header"):
             library = reader.get_header().library
         metadata = _read_metadata(reader, p)
@@ -355,7 +382,7 @@ def read_recording(path: str | Path, progress: Callable[[int, int], None] | None
         stats = summary.statistics if summary is not None else None
         total = stats.message_count if stats is not None else 0
         with _damage(p, "messages"):
-            for i, (topic, log_time, data) in enumerate(_raw_messages(f, None)):
+            for i, (topic, log_time, data) in enumerate(_raw_messages(f, summary, chunks, None)):
                 if progress is not None and i % PROGRESS_EVERY == 0 and i:
                     progress(i, total)
                 counts[topic] = counts.get(topic, 0) + 1
