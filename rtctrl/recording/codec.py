@@ -174,9 +174,10 @@ class CycleDecoder:
 
     Converted :data:`BLOCK` messages at a time (:func:`records_from_json`), so reading a long
     recording holds its array (299 bytes per cycle) rather than its messages as dicts (about
-    4 kB per cycle: an hour at 500 Hz was 7.6 GB). The same array and errors as one
-    :func:`records_from_json` of all the messages; an old recording's missing fields are
-    those its first block lacks.
+    4 kB per cycle: an hour at 500 Hz was 7.6 GB). The same array as one
+    :func:`records_from_json` of all the messages; of several faults it names the first block's
+    (one conversion checks every message's type first, then field by field), indices counted over
+    the whole recording; an old recording's missing fields are those its first block lacks.
     """
 
     #: messages per conversion
