@@ -615,10 +615,12 @@ def test_a_chunk_hidden_in_another_record_and_indexed_in_the_summary_is_refused(
 
 
 # ------------------------------------------------------- only the checked chunks, one at a time
-def _built(path: Path, data_items: list, *, gap: tuple = (), summary_extra: tuple = ()) -> None:
-    """A complete MCAP file: a header, ``data_items`` (records or raw bytes), DataEnd, ``gap`` (records
-    between the data section and the summary), then a summary (``summary_extra``, schema, channel,
-    statistics and the index of the data section's chunks) with its CRC. Built after a review's files."""
+def _built(path: Path, data_items: list, *, gap: tuple = (), summary_extra: tuple = (),
+           summary: bool = True) -> dict[int, int]:
+    """A complete MCAP file: a header, ``data_items`` (records or raw bytes), DataEnd, ``gap`` (records or
+    raw bytes between the data section and the summary), then a summary (``summary_extra``: records or
+    raw bytes; schema, channel, statistics and the index of the data section's chunks) with its CRC, or
+    none; returns the data items' offsets. Built after a review's files."""
     import zlib
 
     from mcap.data_stream import RecordBuilder
@@ -632,10 +634,13 @@ def _built(path: Path, data_items: list, *, gap: tuple = (), summary_extra: tupl
         b.write(item) if isinstance(item, bytes) else item.write(b)
     DataEnd(data_section_crc=0).write(b)
     for item in gap:
-        item.write(b)
+        b.write(item) if isinstance(item, bytes) else item.write(b)
+    if not summary:
+        path.write_bytes(MAGIC + b.end() + struct.pack("<BQQQI", 0x02, 20, 0, 0, 0) + MAGIC)
+        return offsets
     summary_start = len(MAGIC) + b.count
     for item in (*summary_extra, _SCHEMA, _CHANNEL):
-        item.write(b)
+        b.write(item) if isinstance(item, bytes) else item.write(b)
     chunks = [k for k, item in enumerate(data_items) if isinstance(item, Chunk)]
     Statistics(message_count=0, schema_count=1, channel_count=1, attachment_count=0, metadata_count=0,
                chunk_count=len(chunks), message_start_time=0, message_end_time=0, channel_message_counts={}).write(b)
@@ -649,6 +654,7 @@ def _built(path: Path, data_items: list, *, gap: tuple = (), summary_extra: tupl
     footer = struct.pack("<BQQQ", 0x02, 20, summary_start, 0)
     path.write_bytes(MAGIC + head + footer + struct.pack("<I", zlib.crc32(head[summary_start - len(MAGIC):] + footer))
                      + MAGIC)
+    return offsets
 
 
 def _chunk(records: list, usize: int | None = None):
@@ -750,3 +756,99 @@ def test_messages_stream_one_chunk_at_a_time_in_file_order(base, decompressed):
     assert len(decompressed) == chunks
     assert [(t, json.dumps(m)) for t, _ns, m in [first, *rest]] == \
         [(t, json.dumps(json.loads(d))) for t, d in _messages(base)]
+
+
+def _overrun(hidden: bytes) -> bytes:
+    """A schema record declaring 14 bytes whose data field runs over the next record's header into the
+    body of an unknown record holding ``hidden``: a walk by declared lengths skips ``hidden``, mcap's
+    parser reads it as the next record (a review's trick, 18 Dec)."""
+    unknown = struct.pack("<BQ", 0x80, 7 + len(hidden)) + b"\0" * 7 + hidden
+    return struct.pack("<BQ", 0x03, 14) + struct.pack("<HII", 9, 0, 0) + struct.pack("<I", 9 + 7) + unknown
+
+
+def _bytes_of(record) -> bytes:
+    from mcap.data_stream import RecordBuilder
+
+    rb = RecordBuilder()
+    record.write(rb)
+    return rb.end()
+
+
+def test_the_summary_and_the_metadata_are_parsed_record_by_record(tmp_path, decompressed):
+    """Was (a second review, 18 Dec; before this session too): mcap's get_summary decompressed a 400 MiB
+    chunk exposed in the summary by a record whose fields overrun its length (861 MB from 20 kB), and its
+    iter_metadata a chunk after the data section of a file without summary, or one a metadata index
+    pointed at inside an unknown record's body (861 MB each); 16000 metadata indexes of one record took
+    minutes. Now each record is parsed from its own bytes, the metadata from the data section's
+    metadata records: nothing but the good chunks is decompressed."""
+    from mcap.records import Metadata, MetadataIndex
+
+    from rtctrl.recording.reader import MAX_CHUNK_BYTES
+
+    good = _chunk([_SCHEMA, _CHANNEL, *[_cycle(i) for i in range(5)]])
+    bomb = _bytes_of(_chunk([], usize=64 << 20))
+    meta = Metadata(name="rtctrl.run", metadata={"k": json.dumps(1)})
+    _built(tmp_path / "summary.mcap", [good], summary_extra=(_overrun(bomb),))
+    _built(tmp_path / "after.mcap", [good, meta], gap=(bomb,), summary=False)
+    _built(tmp_path / "overrun.mcap", [good, meta, _overrun(bomb)], summary=False)
+    hide = struct.pack("<BQ", 0x80, len(bomb)) + bomb                       # the bomb in an unknown record's body
+    at = _built(tmp_path / "index.mcap", [good, hide, meta])[1] + 9
+    _built(tmp_path / "index.mcap", [good, hide, meta], summary_extra=(     # indexed as metadata, 2000 times
+        MetadataIndex(offset=at, length=len(bomb), name="x"),) * 2000)
+    decompressed.clear()
+    with pytest.raises(RecordingError, match="records: EndOfFile"):
+        read_recording(tmp_path / "summary.mcap")
+    assert decompressed == []
+    for name in ("after.mcap", "overrun.mcap", "index.mcap"):
+        decompressed.clear()
+        rec = read_recording(tmp_path / name)
+        assert len(rec.cycles) == 5 and rec.metadata == {"rtctrl.run": {"k": 1}}, name
+        assert read_metadata(tmp_path / name) == {"rtctrl.run": {"k": 1}}
+        assert decompressed and max(decompressed) <= MAX_CHUNK_BYTES, (name, decompressed)
+
+
+def test_a_chunk_holds_only_schemas_channels_and_messages(tmp_path):
+    """An unknown record inside a chunk is refused (was: 26 chunks of 32 MiB of empty records, a 937 kB
+    file, took 171 s to skip); channels and messages are parsed one at a time (was: every record of the
+    chunk built first, 350 MB for 1.3 million channel records from 43 kB)."""
+    import zlib
+
+    import zstandard
+    from mcap.records import Chunk
+
+    raw = _bytes_of(_SCHEMA) + _bytes_of(_CHANNEL) + _bytes_of(_cycle(0)) + struct.pack("<BQ", 0x80, 0)
+    odd = Chunk(message_start_time=0, message_end_time=0, uncompressed_size=len(raw), uncompressed_crc=zlib.crc32(raw),
+                compression="zstd", data=zstandard.ZstdCompressor().compress(raw))
+    _built(tmp_path / "odd.mcap", [odd])
+    with pytest.raises(RecordingError, match="holds a record of opcode 0x80"):
+        read_recording(tmp_path / "odd.mcap")
+
+
+@pytest.mark.parametrize("option", ["no_chunk_index", "unchunked"])
+def test_well_formed_files_of_other_writers_read_whole(base, tmp_path, option):
+    """Was (a second review of this session's reader): a file the mcap library writes without a chunk
+    index in its summary, or without chunks, read as 0 cycles and exit 0 (the reader took only the
+    indexed chunks). Now: the same cycles and metadata as the recorder's file."""
+    from mcap.writer import IndexType
+
+    opts = {"index_types": IndexType.ALL & ~IndexType.CHUNK} if option == "no_chunk_index" else {"use_chunking": False}
+    with open(base, "rb") as f:
+        reader = make_reader(f)
+        header, summary = reader.get_header(), reader.get_summary()
+        meta = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+        msgs = [(ch.id, m) for _s, ch, m in reader.iter_messages(log_time_order=False)]
+    path = tmp_path / f"{option}.mcap"
+    with open(path, "wb") as out:
+        w = Writer(out, chunk_size=1 << 14, compression=CompressionType.ZSTD, **opts)
+        w.start(profile=header.profile, library=header.library)
+        schemas = {sc.id: w.register_schema(sc.name, sc.encoding, sc.data) for sc in summary.schemas.values()}
+        channels = {c.id: w.register_channel(c.topic, c.message_encoding, schemas[c.schema_id], c.metadata)
+                    for c in summary.channels.values()}
+        for name, values in meta:
+            w.add_metadata(name, values)
+        for cid, m in msgs:
+            w.add_message(channels[cid], m.log_time, m.data, m.publish_time, m.sequence)
+        w.finish()
+    old, new = read_recording(base), read_recording(path)
+    assert len(old.cycles) > 100 and new.cycles.tobytes() == old.cycles.tobytes()
+    assert new.metadata == old.metadata and new.counts == old.counts

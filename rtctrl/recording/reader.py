@@ -8,11 +8,14 @@ exception. Chunk CRCs are checked, and the summary's CRC (a damaged chunk index 
 otherwise drop or repeat whole chunks unnoticed). Before any chunk is decompressed, every
 chunk header of the data section is checked: at most :data:`MAX_CHUNK_BYTES` uncompressed,
 and compressed as rtctrl writes (zstd or none), so that a small hostile file cannot make the
-reader allocate gigabytes (a decompression bomb); only those chunks are ever decompressed (the
-ones the summary indexes, in file order), one at a time, and the summary section may hold none.
+reader allocate gigabytes (a decompression bomb). Every record read is parsed from exactly its own
+bytes, the summary's too (:class:`_Layout`), never through the mcap library's readers: only the
+checked chunks are decompressed (those the summary indexes, else all), in file order, one at a time,
+each yielding its messages one by one; the summary section may hold none.
 """
 from __future__ import annotations
 
+import io
 import json
 import os
 import stat
@@ -28,9 +31,8 @@ import numpy as np
 import zstandard
 from mcap.exceptions import McapError
 from mcap.data_stream import ReadDataStream
-from mcap.reader import McapReader, make_reader
-from mcap.records import Channel, Chunk, Message
-from mcap.stream_reader import breakup_chunk
+from mcap.records import Channel, Chunk, ChunkIndex, Header, Message, Metadata, Schema, Statistics
+from mcap.summary import Summary
 
 from rtctrl.errors import RecordingError
 from rtctrl.recording.codec import CycleDecoder
@@ -52,7 +54,13 @@ CHUNK_COMPRESSIONS = ("zstd", "")
 MAX_CHUNK_RATIO, _RATIO_SLACK = 1024, 64 << 10
 _RECORD_HEAD = struct.Struct("<BQ")
 _CHUNK_HEAD = struct.Struct("<QQQII")         # start, end time, uncompressed size, CRC, compression length
-_OP_CHUNK, _OP_DATA_END = 0x06, 0x0F
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_METADATA, _OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0C, 0x0F
+#: records outside chunks that reading uses (:class:`_Layout`)
+_LOOSE = (_OP_CHANNEL, _OP_MESSAGE, _OP_METADATA)
+#: the record classes by opcode, and the summary's records that reading uses
+_OPCODES = {Header: 0x01, Schema: _OP_SCHEMA, Channel: _OP_CHANNEL, Message: _OP_MESSAGE, ChunkIndex: 0x08,
+            Statistics: 0x0B, Metadata: _OP_METADATA}
+_SUMMARY_RECORDS = {_OP_SCHEMA: Schema, _OP_CHANNEL: Channel, 0x08: ChunkIndex, 0x0B: Statistics}
 #: Prefix of every rtctrl metadata record name; those values are JSON text (writer.encode_metadata).
 RTCTRL_METADATA = "rtctrl."
 
@@ -99,10 +107,34 @@ def open_mcap(path: str | Path) -> IO[bytes]:
     return f
 
 
-def _complete(f: IO[bytes], p: Path) -> set[int]:
+@dataclass
+class _Layout:
+    """What the checks of a complete file found, all that reading it may touch: the offsets of the data
+    section's chunks (each plausible: :func:`chunk_problem`), its records outside chunks as (offset,
+    opcode) (channels, messages and metadata: an unchunked file's content, the metadata), its first
+    record (the header) and the summary, parsed record by record from their own bytes (None: no
+    summary)."""
+
+    chunks: set[int]
+    loose: list[tuple[int, int]]
+    header: Header
+    summary: Summary | None
+
+    def sources(self) -> list[tuple[int, int]]:
+        """(offset, opcode) of what holds the messages, in file order: the chunks the summary
+        indexes (as the mcap library's seeking reader reads them; each a checked chunk: :func:`_layout`),
+        or with no chunk index every chunk and every message record outside chunks (as its linear
+        reader does)."""
+        indexes = self.summary.chunk_indexes if self.summary is not None else []
+        if indexes:
+            return [(offset, _OP_CHUNK) for offset in sorted({i.chunk_start_offset for i in indexes})]
+        return sorted([(offset, _OP_CHUNK) for offset in self.chunks]
+                      + [item for item in self.loose if item[1] in (_OP_CHANNEL, _OP_MESSAGE)])
+
+
+def _layout(f: IO[bytes], p: Path) -> _Layout:
     """Check that the file ends in a footer record and the closing magic (the writer closed it), that
-    the summary matches its CRC, and that every chunk is one rtctrl could write; returns the chunks'
-    offsets."""
+    the summary matches its CRC, and that every chunk is one rtctrl could write; what it holds."""
     f.seek(0, 2)
     size = f.tell()
     if size <= 2 * len(MAGIC):
@@ -116,77 +148,96 @@ def _complete(f: IO[bytes], p: Path) -> set[int]:
                              f"run `rtctrl recover {p}`")
     summary_start, _offsets, crc = struct.unpack_from("<QQI", tail, len(_FOOTER_HEAD))
     try:
-        if summary_start:
-            _check_summary(f, p, summary_start, footer, crc)
-        chunks = _check_chunks(f, p, summary_start or footer)
+        summary = _summary(f, p, summary_start, footer, crc) if summary_start else None
+        chunks, loose = _check_data(f, p, summary_start or footer)
+        header = _record(f, len(MAGIC), Header)
     except RecordingError:
         raise
     except DAMAGE as exc:                             # a header cut short, a zstd frame header torn
-        raise _damaged(p, f"data section: {one_line(exc)}") from None
-    f.seek(0)
-    return chunks
-
-
-def _checked_reader(f: IO[bytes], p: Path) -> tuple[McapReader, Any, list[int]]:
-    """(the mcap reader, its summary or None, the offsets of the chunks to read in file order) of a
-    complete file (:func:`_complete`). The chunks are those the summary indexes (every one of them a
-    checked chunk of the data section: an index pointing elsewhere, e.g. at a chunk hidden in another
-    record's body, is refused), or without a summary the data section's checked chunks; nothing else
-    of the file is ever decompressed (:func:`_raw_messages`)."""
-    chunks = _complete(f, p)
-    reader = _reader(f)
-    with _damage(p, "summary"):
-        summary = reader.get_summary()
-    if summary is None:
-        return reader, None, sorted(chunks)
-    for index in summary.chunk_indexes:
-        if index.chunk_start_offset not in chunks:
+        raise _damaged(p, f"records: {one_line(exc)}") from None
+    for index in summary.chunk_indexes if summary is not None else ():
+        if index.chunk_start_offset not in chunks:         # e.g. a chunk hidden in another record's body
             raise _damaged(p, f"the summary indexes a chunk at byte {index.chunk_start_offset} that the data "
                               "section does not hold")
-    return reader, summary, sorted({index.chunk_start_offset for index in summary.chunk_indexes})
+    f.seek(0)
+    return _Layout(chunks, loose, header, summary)
 
 
 def _damaged(p: Path, what: str) -> RecordingError:
     return RecordingError(f"{p}: damaged MCAP file ({what}) - `rtctrl recover {p}` keeps what is readable")
 
 
-def _check_summary(f: IO[bytes], p: Path, start: int, footer: int, crc: int) -> None:
-    """The summary section's CRC: over its bytes and the footer's fields before the CRC (MCAP spec);
-    0 = not computed by the writer. No chunk in it (the mcap reader would decompress it)."""
+def _summary(f: IO[bytes], p: Path, start: int, footer: int, crc: int) -> Summary:
+    """The summary section, its CRC checked (over its bytes and the footer's fields before the CRC, MCAP
+    spec; 0 = not computed by the writer), each record parsed from exactly its own bytes (the mcap
+    library's parser follows a record's fields past its declared length, so a record could expose
+    bytes hidden in the next one's body: a chunk it would decompress). A chunk there is refused."""
     end = footer + len(_FOOTER_HEAD) + 16
     if not len(MAGIC) <= start <= footer:
         raise _damaged(p, f"summary start {start} outside the file")
-    pos = start                                       # the mcap reader parses (decompresses) whatever is there
+    if crc != 0:
+        f.seek(start)
+        value, left = 0, end - start
+        while left > 0:                               # in blocks: a start damaged to 8 reads the whole file
+            block = f.read(min(left, 1 << 20))
+            if not block:
+                break
+            value, left = zlib.crc32(block, value), left - len(block)
+        if value != crc:
+            raise _damaged(p, "summary CRC mismatch: its chunk index cannot be trusted")
+    summary = Summary()
+    pos = start
     while pos + _RECORD_HEAD.size <= footer:
         f.seek(pos)
         opcode, length = _RECORD_HEAD.unpack(f.read(_RECORD_HEAD.size))
         if opcode == _OP_CHUNK:
             raise _damaged(p, f"a chunk in the summary section at byte {pos}")
+        if pos + _RECORD_HEAD.size + length > footer:
+            raise _damaged(p, f"the summary record at byte {pos} runs past the footer")
+        kind = _SUMMARY_RECORDS.get(opcode)
+        if kind is not None:
+            record = _record(f, pos, kind)
+            if isinstance(record, Schema):
+                summary.schemas[record.id] = record
+            elif isinstance(record, Channel):
+                summary.channels[record.id] = record
+            elif isinstance(record, ChunkIndex):
+                summary.chunk_indexes.append(record)
+            elif isinstance(record, Statistics):
+                summary.statistics = record
         pos += _RECORD_HEAD.size + length
-    if crc == 0:
-        return
-    f.seek(start)
-    value, left = 0, end - start
-    while left > 0:                                   # in blocks: a start damaged to 8 reads the whole file
-        block = f.read(min(left, 1 << 20))
-        if not block:
-            break
-        value, left = zlib.crc32(block, value), left - len(block)
-    if value != crc:
-        raise _damaged(p, "summary CRC mismatch: its chunk index cannot be trusted")
+    return summary
 
 
-def _check_chunks(f: IO[bytes], p: Path, end: int) -> set[int]:
-    """Walk the data section's record headers (seeking over their bodies) up to ``end``: every chunk
-    plausible (:func:`chunk_problem`); returns their offsets. A torn or overlong record is the mcap
-    reader's to report."""
+def _record(f: IO[bytes], pos: int, kind: Any) -> Any:
+    """The record of class ``kind`` at byte ``pos``, parsed from its own bytes only (a field running past
+    the record's length is the end of its bytes: EndOfFile)."""
+    f.seek(pos)
+    opcode, length = _RECORD_HEAD.unpack(f.read(_RECORD_HEAD.size))
+    if opcode != _OPCODES[kind]:
+        raise McapError(f"expected a {kind.__name__} record at byte {pos}, found opcode 0x{opcode:02x}")
+    body = f.read(length)
+    if len(body) < length:
+        raise McapError(f"the {kind.__name__} record at byte {pos} is cut short")
+    stream = ReadDataStream(io.BytesIO(body))
+    return kind.read(stream, length) if kind is Message else kind.read(stream)
+
+
+def _check_data(f: IO[bytes], p: Path, end: int) -> tuple[set[int], list[tuple[int, int]]]:
+    """Walk the data section's record headers (seeking over their bodies) up to ``end`` or its DataEnd:
+    every chunk plausible (:func:`chunk_problem`). Returns the chunks' offsets and the (offset, opcode)
+    of the channel, message and metadata records outside chunks. A torn or overlong
+    record is the parse's to report."""
     offsets: set[int] = set()
+    loose: list[tuple[int, int]] = []
     pos = len(MAGIC)
     while pos + _RECORD_HEAD.size <= end:
         f.seek(pos)
         opcode, length = _RECORD_HEAD.unpack(f.read(_RECORD_HEAD.size))
         if opcode == _OP_DATA_END:
             break
+        if opcode in _LOOSE:
+            loose.append((pos, opcode))
         if opcode == _OP_CHUNK and length >= _CHUNK_HEAD.size:
             _t0, _t1, usize, _crc, clen = _CHUNK_HEAD.unpack(f.read(_CHUNK_HEAD.size))
             if clen > 16:                                 # no compression name is this long: never read it
@@ -200,7 +251,7 @@ def _check_chunks(f: IO[bytes], p: Path, end: int) -> set[int]:
                 raise _damaged(p, f"a chunk at byte {pos} {problem}")
             offsets.add(pos)
         pos += _RECORD_HEAD.size + length
-    return offsets
+    return offsets, loose
 
 
 def chunk_problem(usize: int, compression: str, data_len: int, data_head: bytes) -> str:
@@ -232,10 +283,6 @@ def _damage(p: Path, what: str) -> Iterator[None]:
     except DAMAGE as exc:
         raise RecordingError(f"{p}: damaged MCAP file ({what}: {one_line(exc)}) - "
                              f"`rtctrl recover {p}` keeps what is readable") from None
-
-
-def _reader(f: IO[bytes]) -> McapReader:
-    return make_reader(f, validate_crcs=True)
 
 
 def decode_json(data: bytes | str) -> Any:
@@ -285,29 +332,60 @@ class Recording:
     library: str = ""
 
 
-def _raw_messages(f: IO[bytes], summary: Any, chunks: list[int],
+def _raw_messages(f: IO[bytes], layout: _Layout,
                   topics: Iterable[str] | None) -> Iterator[tuple[str, int, bytes]]:
-    """(topic, log time ns, data) of the messages of the chunks at the byte offsets ``chunks`` (checked:
-    :func:`_checked_reader`), in that order, one chunk decompressed at a time (its CRC checked). Not the
-    mcap reader's ``iter_messages(log_time_order=False)``: mcap 1.6 queues every chunk index before
-    the first chunk's messages, so it decompresses the whole file before the first message (1.3 kB
-    held per message: an hour's recording in memory); and not its non-seeking reader, which would
-    read what the checks never saw (records after the data section, a chunk exposed by a record
-    whose fields run past its length). Channels: the summary's, and those the chunks define."""
+    """(topic, log time ns, data) of the messages in file order (:meth:`_Layout.sources`): a chunk
+    decompressed at a time, its CRC checked; a record outside chunks parsed from its own bytes. Not the
+    mcap library's readers: the seeking one's ``iter_messages(log_time_order=False)`` decompresses every
+    chunk before the first message (mcap 1.6: 1.3 kB held per message, an hour's recording in memory),
+    the linear one reads what the checks never saw (records after the data section, a chunk exposed by
+    a record whose fields run past its length). Channels: the summary's, then those the file defines."""
     wanted = None if topics is None else set(topics)
-    channels: dict[int, Channel] = dict(summary.channels) if summary is not None else {}
-    for offset in chunks:
-        f.seek(offset + _RECORD_HEAD.size)
-        for record in breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True):
+    channels: dict[int, Channel] = dict(layout.summary.channels) if layout.summary is not None else {}
+    for offset, opcode in layout.sources():
+        if opcode == _OP_CHUNK:
+            f.seek(offset + _RECORD_HEAD.size)
+            records: Iterable[Any] = _chunk_records(Chunk.read(ReadDataStream(f)), offset)
+        else:
+            records = [_record(f, offset, Channel if opcode == _OP_CHANNEL else Message)]
+        for record in records:
             if isinstance(record, Channel):
                 channels.setdefault(record.id, record)
             elif isinstance(record, Message):
                 channel = channels.get(record.channel_id)
                 if channel is None:
-                    raise McapError(f"a message in the chunk at byte {offset} is on channel {record.channel_id}, "
-                                    "which no channel record defines")
+                    raise McapError(f"a message at or in the record at byte {offset} is on channel "
+                                    f"{record.channel_id}, which no channel record defines")
                 if wanted is None or channel.topic in wanted:
                     yield channel.topic, record.log_time, record.data
+
+
+def _chunk_records(chunk: Chunk, offset: int) -> Iterator[Channel | Message]:
+    """The channel and message records of ``chunk`` (at byte ``offset``), one at a time, each parsed from
+    exactly its own bytes; its schemas skipped. Not mcap's ``breakup_chunk``: that builds every record of
+    the chunk first (1.3 million channel records of a 43 kB file: 350 MB) and lets a record's fields run
+    into the next. A chunk holds only schemas, channels and messages (MCAP spec; rtctrl writes those):
+    another record is refused (32 MiB of empty records took minutes to skip)."""
+    data = chunk.data if chunk.compression == "" else zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    if len(data) != chunk.uncompressed_size:
+        raise McapError(f"the chunk at byte {offset} holds {len(data)} bytes, not {chunk.uncompressed_size}")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise McapError(f"the chunk at byte {offset} fails its CRC")
+    view = memoryview(data)
+    pos = 0
+    while pos < len(data):
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        body = view[pos + _RECORD_HEAD.size: pos + _RECORD_HEAD.size + length]
+        if len(body) < length:
+            raise McapError(f"a record in the chunk at byte {offset} runs past its end")
+        if opcode == _OP_MESSAGE:
+            yield Message.read(ReadDataStream(io.BytesIO(body)), length)
+        elif opcode == _OP_CHANNEL:
+            yield Channel.read(ReadDataStream(io.BytesIO(body)))
+        elif opcode != _OP_SCHEMA:
+            raise McapError(f"the chunk at byte {offset} holds a record of opcode 0x{opcode:02x} (only schemas, "
+                            "channels and messages belong there)")
+        pos += _RECORD_HEAD.size + length
 
 
 def _decode_message(p: Path, topic: str, index: int, data: bytes) -> Any:
@@ -333,22 +411,25 @@ def iter_json_messages(path: str | Path, topics: Iterable[str] | None = None) \
     """(topic, log_time ns, decoded message) of a complete recording, in file order."""
     p = Path(path)
     with open_mcap(p) as f:
-        _, summary, chunks = _checked_reader(f, p)
+        layout = _layout(f, p)
         with _damage(p, "messages"):
-            for i, (topic, log_time, data) in enumerate(_raw_messages(f, summary, chunks, topics)):
+            for i, (topic, log_time, data) in enumerate(_raw_messages(f, layout, topics)):
                 yield topic, log_time, _decode_message(p, topic, i, data)
 
 
-def _read_metadata(reader: McapReader, p: Path) -> dict[str, dict[str, Any]]:
+def _read_metadata(f: IO[bytes], layout: _Layout, p: Path) -> dict[str, dict[str, Any]]:
+    """The metadata records of the data section, each parsed from its own bytes (not through the
+    summary's metadata index: an index may point anywhere, and many times at one record)."""
     with _damage(p, "metadata"):
-        return {m.name: decode_metadata_record(m.name, m.metadata) for m in reader.iter_metadata()}
+        records = [_record(f, offset, Metadata) for offset, opcode in layout.loose if opcode == _OP_METADATA]
+        return {m.name: decode_metadata_record(m.name, m.metadata) for m in records}
 
 
 def read_metadata(path: str | Path) -> dict[str, dict[str, Any]]:
     """name -> decoded document of every metadata record of a complete recording (see :class:`Recording`)."""
     p = Path(path)
     with open_mcap(p) as f:
-        return _read_metadata(_checked_reader(f, p)[0], p)
+        return _read_metadata(f, _layout(f, p), p)
 
 
 #: messages between two calls of read_recording's ``progress``
@@ -365,10 +446,9 @@ def read_recording(path: str | Path, progress: Callable[[int, int], None] | None
     """
     p = Path(path)
     with open_mcap(p) as f:
-        reader, summary, chunks = _checked_reader(f, p)
-        with _damage(p, "header"):
-            library = reader.get_header().library
-        metadata = _read_metadata(reader, p)
+        layout = _layout(f, p)
+        summary, library = layout.summary, layout.header.library
+        metadata = _read_metadata(f, layout, p)
         channels = list(summary.channels.values()) if summary is not None else []
         if summary is not None and not is_rtctrl(channels, metadata):
             topics = ", ".join(sorted({c.topic for c in channels})) or "none"
@@ -382,7 +462,7 @@ def read_recording(path: str | Path, progress: Callable[[int, int], None] | None
         stats = summary.statistics if summary is not None else None
         total = stats.message_count if stats is not None else 0
         with _damage(p, "messages"):
-            for i, (topic, log_time, data) in enumerate(_raw_messages(f, summary, chunks, None)):
+            for i, (topic, log_time, data) in enumerate(_raw_messages(f, layout, None)):
                 if progress is not None and i % PROGRESS_EVERY == 0 and i:
                     progress(i, total)
                 counts[topic] = counts.get(topic, 0) + 1
