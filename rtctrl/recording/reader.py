@@ -60,6 +60,7 @@ _LOOSE = (_OP_CHANNEL, _OP_MESSAGE, _OP_METADATA)
 #: the record classes by opcode, and the summary's records that reading uses
 _OPCODES = {Header: 0x01, Schema: _OP_SCHEMA, Channel: _OP_CHANNEL, Message: _OP_MESSAGE, ChunkIndex: 0x08,
             Statistics: 0x0B, Metadata: _OP_METADATA}
+_CHUNK_RECORDS = {_OP_SCHEMA: Schema, _OP_CHANNEL: Channel, _OP_MESSAGE: Message}
 _SUMMARY_RECORDS = {_OP_SCHEMA: Schema, _OP_CHANNEL: Channel, 0x08: ChunkIndex, 0x0B: Statistics}
 #: Prefix of every rtctrl metadata record name; those values are JSON text (writer.encode_metadata).
 RTCTRL_METADATA = "rtctrl."
@@ -219,8 +220,14 @@ def _record(f: IO[bytes], pos: int, kind: Any) -> Any:
     body = f.read(length)
     if len(body) < length:
         raise McapError(f"the {kind.__name__} record at byte {pos} is cut short")
+    return parse_record(kind, body)
+
+
+def parse_record(kind: Any, body: bytes | memoryview) -> Any:
+    """A record of the mcap class ``kind`` (Header, Schema, Channel, Message, Metadata, ...) from its body,
+    its bytes only: a field running past them is EndOfFile, never the next record's bytes."""
     stream = ReadDataStream(io.BytesIO(body))
-    return kind.read(stream, length) if kind is Message else kind.read(stream)
+    return kind.read(stream, len(body)) if kind is Message else kind.read(stream)
 
 
 def _check_data(f: IO[bytes], p: Path, end: int) -> tuple[set[int], list[tuple[int, int]]]:
@@ -345,7 +352,7 @@ def _raw_messages(f: IO[bytes], layout: _Layout,
     for offset, opcode in layout.sources():
         if opcode == _OP_CHUNK:
             f.seek(offset + _RECORD_HEAD.size)
-            records: Iterable[Any] = _chunk_records(Chunk.read(ReadDataStream(f)), offset)
+            records: Iterable[Any] = chunk_records(Chunk.read(ReadDataStream(f)), f"at byte {offset}")
         else:
             records = [_record(f, offset, Channel if opcode == _OP_CHANNEL else Message)]
         for record in records:
@@ -360,31 +367,30 @@ def _raw_messages(f: IO[bytes], layout: _Layout,
                     yield channel.topic, record.log_time, record.data
 
 
-def _chunk_records(chunk: Chunk, offset: int) -> Iterator[Channel | Message]:
-    """The channel and message records of ``chunk`` (at byte ``offset``), one at a time, each parsed from
-    exactly its own bytes; its schemas skipped. Not mcap's ``breakup_chunk``: that builds every record of
-    the chunk first (1.3 million channel records of a 43 kB file: 350 MB) and lets a record's fields run
-    into the next. A chunk holds only schemas, channels and messages (MCAP spec; rtctrl writes those):
-    another record is refused (32 MiB of empty records took minutes to skip)."""
+def chunk_records(chunk: Chunk, where: str) -> Iterator[Schema | Channel | Message]:
+    """The schema, channel and message records of ``chunk`` (``where``: its place, for errors), one at a
+    time, each parsed from its own bytes (:func:`parse_record`); its CRC checked. Not mcap's
+    ``breakup_chunk``: that builds every record of the chunk first (1.3 million channel records of a
+    43 kB file: 350 MB) and lets a record's fields run into the next. A chunk holds only schemas,
+    channels and messages (MCAP spec; rtctrl writes those): another record is refused (32 MiB of empty
+    records took minutes to skip). Decompress only a chunk :func:`chunk_problem` passed."""
     data = chunk.data if chunk.compression == "" else zstandard.decompress(chunk.data, chunk.uncompressed_size)
     if len(data) != chunk.uncompressed_size:
-        raise McapError(f"the chunk at byte {offset} holds {len(data)} bytes, not {chunk.uncompressed_size}")
+        raise McapError(f"the chunk {where} holds {len(data)} bytes, not {chunk.uncompressed_size}")
     if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
-        raise McapError(f"the chunk at byte {offset} fails its CRC")
+        raise McapError(f"the chunk {where} fails its CRC")
     view = memoryview(data)
     pos = 0
     while pos < len(data):
         opcode, length = _RECORD_HEAD.unpack_from(data, pos)
         body = view[pos + _RECORD_HEAD.size: pos + _RECORD_HEAD.size + length]
         if len(body) < length:
-            raise McapError(f"a record in the chunk at byte {offset} runs past its end")
-        if opcode == _OP_MESSAGE:
-            yield Message.read(ReadDataStream(io.BytesIO(body)), length)
-        elif opcode == _OP_CHANNEL:
-            yield Channel.read(ReadDataStream(io.BytesIO(body)))
-        elif opcode != _OP_SCHEMA:
-            raise McapError(f"the chunk at byte {offset} holds a record of opcode 0x{opcode:02x} (only schemas, "
-                            "channels and messages belong there)")
+            raise McapError(f"a record in the chunk {where} runs past its end")
+        kind = _CHUNK_RECORDS.get(opcode)
+        if kind is None:
+            raise McapError(f"the chunk {where} holds a record of opcode 0x{opcode:02x} (only schemas, channels "
+                            "and messages belong there)")
+        yield parse_record(kind, body)
         pos += _RECORD_HEAD.size + length
 
 

@@ -44,7 +44,6 @@ import numpy as np
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, Header, Message, Metadata, Schema
-from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from rtctrl.errors import RecordingError
@@ -53,8 +52,8 @@ from rtctrl.loop.stats import DeadlineStats
 from rtctrl.record import CYCLE_DTYPE
 from rtctrl.recording.analysis import histogram_params
 from rtctrl.recording.codec import records_from_json
-from rtctrl.recording.reader import (DAMAGE, MAGIC, MAX_CHUNK_BYTES, RTCTRL_METADATA, chunk_problem, decode_json,
-                                     decode_metadata_record, one_line, open_mcap)
+from rtctrl.recording.reader import (DAMAGE, MAGIC, MAX_CHUNK_BYTES, RTCTRL_METADATA, chunk_problem, chunk_records,
+                                     decode_json, decode_metadata_record, one_line, open_mcap, parse_record)
 from rtctrl.recording.schemas import (CHANNELS, CYCLE_TOPIC, EVENTS_TOPIC, MESSAGE_ENCODING, SCHEMA_ENCODING,
                                       STATUS_TOPIC)
 from rtctrl.recording.writer import LIBRARY, PROFILE, encode_metadata
@@ -337,28 +336,26 @@ def _chunk_records(body: bytes) -> list[Any]:
     problem = chunk_problem(chunk.uncompressed_size, chunk.compression, len(chunk.data), chunk.data[:18])
     if problem:                                        # before anything is allocated for it
         raise _CorruptRecord(f"chunk {problem}")
-    return breakup_chunk(chunk, validate_crc=True)
+    return list(chunk_records(chunk, "here"))           # whole before any of it is written
+
+
+#: the records recover copies, by opcode (chunks and metadata: :func:`_parse`)
+_RECORDS: dict[int, type] = {Opcode.HEADER: Header, Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel,
+                             Opcode.MESSAGE: Message}
 
 
 def _parse(opcode: int, body: bytes) -> Any:
     if opcode == Opcode.CHUNK:
         return _chunk_records(body)
-    stream = ReadDataStream(io.BytesIO(body))
-    if opcode == Opcode.HEADER:
-        return Header.read(stream)
-    if opcode == Opcode.SCHEMA:
-        return Schema.read(stream)
-    if opcode == Opcode.CHANNEL:
-        return Channel.read(stream)
-    if opcode == Opcode.MESSAGE:
-        return Message.read(stream, len(body))
     if opcode == Opcode.METADATA:  # copied as found: it must fill its record exactly (no junk after it)
+        stream = ReadDataStream(io.BytesIO(body))
         m = Metadata.read(stream)
         if stream.count != len(body):
             raise _CorruptRecord(f"metadata record {m.name[:60]!r} ends {len(body) - stream.count} bytes before "
                                  "its record")
         return m
-    return None  # indexes, statistics, attachments, ...: not needed, rebuilt by the writer
+    kind = _RECORDS.get(opcode)
+    return None if kind is None else parse_record(kind, body)   # indexes, statistics, ...: rebuilt by the writer
 
 
 def _intact_at(f: IO[bytes], q: int, size: int) -> bool:
