@@ -824,19 +824,23 @@ def test_a_chunk_holds_only_schemas_channels_and_messages(tmp_path):
         read_recording(tmp_path / "odd.mcap")
 
 
-@pytest.mark.parametrize("option", ["no_chunk_index", "unchunked"])
+@pytest.mark.parametrize("option", ["no_chunk_index", "unchunked", "no_repeated_channels"])
 def test_well_formed_files_of_other_writers_read_whole(base, tmp_path, option):
     """Was (a second review of this session's reader): a file the mcap library writes without a chunk
     index in its summary, or without chunks, read as 0 cycles and exit 0 (the reader took only the
-    indexed chunks). Now: the same cycles and metadata as the recorder's file."""
+    indexed chunks); one written with no channel in its summary was "not an rtctrl recording" (a third
+    review; before this session too). Now: the same cycles and metadata as the recorder's file."""
     from mcap.writer import IndexType
 
-    opts = {"index_types": IndexType.ALL & ~IndexType.CHUNK} if option == "no_chunk_index" else {"use_chunking": False}
+    opts = {"no_chunk_index": {"index_types": IndexType.ALL & ~IndexType.CHUNK}, "unchunked": {"use_chunking": False},
+            "no_repeated_channels": {"repeat_channels": False, "repeat_schemas": False}}[option]
     with open(base, "rb") as f:
         reader = make_reader(f)
         header, summary = reader.get_header(), reader.get_summary()
         meta = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
         msgs = [(ch.id, m) for _s, ch, m in reader.iter_messages(log_time_order=False)]
+    if option == "no_repeated_channels":
+        meta = []                                # its rtctrl channels alone make it an rtctrl recording
     path = tmp_path / f"{option}.mcap"
     with open(path, "wb") as out:
         w = Writer(out, chunk_size=1 << 14, compression=CompressionType.ZSTD, **opts)
@@ -851,4 +855,49 @@ def test_well_formed_files_of_other_writers_read_whole(base, tmp_path, option):
         w.finish()
     old, new = read_recording(base), read_recording(path)
     assert len(old.cycles) > 100 and new.cycles.tobytes() == old.cycles.tobytes()
-    assert new.metadata == old.metadata and new.counts == old.counts
+    assert new.counts == old.counts and new.metadata == (old.metadata if meta else {})
+
+
+def test_an_incomplete_chunk_index_loses_no_chunk(base, tmp_path):
+    """Every other chunk index hidden (its opcode made unknown, the summary CRC made right again): the
+    mcap library's seeking reader then reads half of the file, exit 0 (so did this reader before, a third
+    review found). Now every checked chunk of the data section is read, the index only checked."""
+    import zlib
+
+    data = bytearray(base.read_bytes())
+    start, footer = _footer(bytes(data))
+    pos, hidden = start, 0
+    while pos < footer:
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == 0x08:
+            hidden += 1
+            if hidden % 2:
+                data[pos] = 0x80
+        pos += 9 + length
+    assert hidden > 3
+    struct.pack_into("<I", data, footer + 9 + 16, zlib.crc32(bytes(data[start:footer + 9 + 16])))
+    path = tmp_path / "partial.mcap"
+    path.write_bytes(bytes(data))
+    assert len(_summary(path).chunk_indexes) < hidden                  # the library's view: fewer chunks
+    assert read_recording(path).cycles.tobytes() == read_recording(base).cycles.tobytes()
+
+
+def test_chunks_announcing_more_than_256_times_the_file_are_refused(tmp_path):
+    """Each chunk within its limits (32 MiB, 1024 to 1), together 1 GB from a 1 MB file: a third review's
+    file of minimal messages took minutes to parse (counted, not decoded). The whole file's chunks may
+    hold at most MAX_FILE_RATIO times its size (plus one chunk)."""
+    from rtctrl.recording.reader import MAX_CHUNK_BYTES, MAX_FILE_RATIO
+
+    from mcap.records import Schema
+
+    zeros = _chunk([Schema(id=2, name="pad", encoding="", data=b"\0" * (80 << 10))])   # 80 kB in ~230 bytes
+    n = 64
+    while True:                                                  # enough of them to pass the file's budget
+        _built(tmp_path / "many.mcap", [zeros] * n)
+        if (tmp_path / "many.mcap").stat().st_size * MAX_FILE_RATIO + MAX_CHUNK_BYTES < n * zeros.uncompressed_size:
+            break
+        n *= 2
+    _built(tmp_path / "fewer.mcap", [zeros] * 4)                # within it: read (no cycles in them)
+    assert len(read_recording(tmp_path / "fewer.mcap").cycles) == 0
+    with pytest.raises(RecordingError, match=f"more than {MAX_FILE_RATIO} times the file's size"):
+        read_recording(tmp_path / "many.mcap")

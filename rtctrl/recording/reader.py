@@ -10,8 +10,8 @@ chunk header of the data section is checked: at most :data:`MAX_CHUNK_BYTES` unc
 and compressed as rtctrl writes (zstd or none), so that a small hostile file cannot make the
 reader allocate gigabytes (a decompression bomb). Every record read is parsed from exactly its own
 bytes, the summary's too (:class:`_Layout`), never through the mcap library's readers: only the
-checked chunks are decompressed (those the summary indexes, else all), in file order, one at a time,
-each yielding its messages one by one; the summary section may hold none.
+data section's checked chunks are decompressed, in file order, one at a time, each yielding its
+messages one by one (the summary's chunk index must point at them); the summary may hold none.
 """
 from __future__ import annotations
 
@@ -52,7 +52,12 @@ CHUNK_COMPRESSIONS = ("zstd", "")
 #: claims more is a bomb (32 MiB of zeros: 3.7 million empty records for the parser). With the chunk's
 #: data inside its record (checked), parsing a hostile file costs at most this ratio times its size.
 MAX_CHUNK_RATIO, _RATIO_SLACK = 1024, 64 << 10
+#: ... and no whole recording (its records other than chunks count too): the chunks of a file may hold
+#: at most this many times its size, plus one chunk. A hostile file of 1 MB then costs at most 256 MB of
+#: records to parse (~20 s of the smallest records), not 1 GB (minutes: a review, 18 Dec).
+MAX_FILE_RATIO = 256
 _RECORD_HEAD = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")        # channel id, sequence, log time, publish time (then the data)
 _CHUNK_HEAD = struct.Struct("<QQQII")         # start, end time, uncompressed size, CRC, compression length
 _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_METADATA, _OP_DATA_END = 0x03, 0x04, 0x05, 0x06, 0x0C, 0x0F
 #: records outside chunks that reading uses (:class:`_Layout`)
@@ -122,13 +127,10 @@ class _Layout:
     summary: Summary | None
 
     def sources(self) -> list[tuple[int, int]]:
-        """(offset, opcode) of what holds the messages, in file order: the chunks the summary
-        indexes (as the mcap library's seeking reader reads them; each a checked chunk: :func:`_layout`),
-        or with no chunk index every chunk and every message record outside chunks (as its linear
-        reader does)."""
-        indexes = self.summary.chunk_indexes if self.summary is not None else []
-        if indexes:
-            return [(offset, _OP_CHUNK) for offset in sorted({i.chunk_start_offset for i in indexes})]
+        """(offset, opcode) of what holds the messages, in file order: every chunk of the data section
+        and every channel and message record outside chunks, as the mcap library's linear reader reads
+        them; the same as its seeking reader for a file whose summary indexes every chunk, and no chunk
+        lost where the index is incomplete (damaged, or a writer that left one out)."""
         return sorted([(offset, _OP_CHUNK) for offset in self.chunks]
                       + [item for item in self.loose if item[1] in (_OP_CHANNEL, _OP_MESSAGE)])
 
@@ -232,11 +234,14 @@ def parse_record(kind: Any, body: bytes | memoryview) -> Any:
 
 def _check_data(f: IO[bytes], p: Path, end: int) -> tuple[set[int], list[tuple[int, int]]]:
     """Walk the data section's record headers (seeking over their bodies) up to ``end`` or its DataEnd:
-    every chunk plausible (:func:`chunk_problem`). Returns the chunks' offsets and the (offset, opcode)
-    of the channel, message and metadata records outside chunks. A torn or overlong
-    record is the parse's to report."""
+    every chunk plausible (:func:`chunk_problem`), and all of them together at most
+    :data:`MAX_FILE_RATIO` times the file. Returns the chunks' offsets and the (offset, opcode) of the
+    channel, message and metadata records outside chunks. A torn or overlong record is the parse's to
+    report."""
     offsets: set[int] = set()
     loose: list[tuple[int, int]] = []
+    f.seek(0, 2)
+    budget = MAX_FILE_RATIO * f.tell() + MAX_CHUNK_BYTES
     pos = len(MAGIC)
     while pos + _RECORD_HEAD.size <= end:
         f.seek(pos)
@@ -256,6 +261,10 @@ def _check_data(f: IO[bytes], p: Path, end: int) -> tuple[set[int], list[tuple[i
             problem = chunk_problem(usize, compression, data_len, f.read(18))
             if problem:
                 raise _damaged(p, f"a chunk at byte {pos} {problem}")
+            budget -= usize
+            if budget < 0:
+                raise _damaged(p, f"its chunks announce more than {MAX_FILE_RATIO} times the file's size "
+                                  "(no recording compresses that well)")
             offsets.add(pos)
         pos += _RECORD_HEAD.size + length
     return offsets, loose
@@ -386,11 +395,18 @@ def chunk_records(chunk: Chunk, where: str) -> Iterator[Schema | Channel | Messa
         body = view[pos + _RECORD_HEAD.size: pos + _RECORD_HEAD.size + length]
         if len(body) < length:
             raise McapError(f"a record in the chunk {where} runs past its end")
-        kind = _CHUNK_RECORDS.get(opcode)
-        if kind is None:
-            raise McapError(f"the chunk {where} holds a record of opcode 0x{opcode:02x} (only schemas, channels "
-                            "and messages belong there)")
-        yield parse_record(kind, body)
+        if opcode == _OP_MESSAGE:                 # the most frequent by far: its fixed fields at once
+            if length < _MESSAGE_HEAD.size:
+                raise McapError(f"a message in the chunk {where} is shorter than its fields")
+            channel, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(body)
+            yield Message(channel_id=channel, sequence=sequence, log_time=log_time, publish_time=publish_time,
+                          data=bytes(body[_MESSAGE_HEAD.size:]))
+        else:
+            kind = _CHUNK_RECORDS.get(opcode)
+            if kind is None:
+                raise McapError(f"the chunk {where} holds a record of opcode 0x{opcode:02x} (only schemas, "
+                                "channels and messages belong there)")
+            yield parse_record(kind, body)
         pos += _RECORD_HEAD.size + length
 
 
@@ -456,7 +472,7 @@ def read_recording(path: str | Path, progress: Callable[[int, int], None] | None
         summary, library = layout.summary, layout.header.library
         metadata = _read_metadata(f, layout, p)
         channels = list(summary.channels.values()) if summary is not None else []
-        if summary is not None and not is_rtctrl(channels, metadata):
+        if channels and not is_rtctrl(channels, metadata):      # (a summary may list no channel at all)
             topics = ", ".join(sorted({c.topic for c in channels})) or "none"
             raise RecordingError(f"{p}: not an rtctrl recording (written by {library!r}; no rtctrl channel "
                                  f"or metadata; channels: {topics[:120]})")
@@ -484,7 +500,7 @@ def read_recording(path: str | Path, progress: Callable[[int, int], None] | None
                     raise RecordingError(f"{p}: message {counts[topic] - 1} on {topic} is not a JSON object - "
                                          f"`rtctrl recover {p}` keeps what is readable")
                 (rec.events if topic == EVENTS_TOPIC else rec.status).append(msg)
-    if summary is None and not is_rtctrl([], metadata) and not any(counts[t] for t in CHANNELS):
+    if not channels and not is_rtctrl([], metadata) and not any(counts[t] for t in CHANNELS):
         raise RecordingError(f"{p}: not an rtctrl recording (written by {library!r}; no rtctrl channel or "
                              f"metadata)")
     with _cycle_errors(p):
