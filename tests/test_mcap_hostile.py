@@ -822,6 +822,10 @@ def test_a_chunk_holds_only_schemas_channels_and_messages(tmp_path):
     _built(tmp_path / "odd.mcap", [odd])
     with pytest.raises(RecordingError, match="holds a record of opcode 0x80"):
         read_recording(tmp_path / "odd.mcap")
+    good = _chunk([_SCHEMA, _CHANNEL, _cycle(0)])                       # a loose message claiming 4 EiB
+    _built(tmp_path / "long.mcap", [good, struct.pack("<BQ", 0x05, 1 << 62) + b"\0" * 30], summary=False)
+    with pytest.raises(RecordingError, match="the Message record at byte \\d+ is cut short"):
+        read_recording(tmp_path / "long.mcap")
 
 
 @pytest.mark.parametrize("option", ["no_chunk_index", "unchunked", "no_repeated_channels"])

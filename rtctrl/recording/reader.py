@@ -215,14 +215,14 @@ def _summary(f: IO[bytes], p: Path, start: int, footer: int, crc: int) -> Summar
 def _record(f: IO[bytes], pos: int, kind: Any) -> Any:
     """The record of class ``kind`` at byte ``pos``, parsed from its own bytes only (a field running past
     the record's length is the end of its bytes: EndOfFile)."""
+    size = f.seek(0, 2)
     f.seek(pos)
     opcode, length = _RECORD_HEAD.unpack(f.read(_RECORD_HEAD.size))
     if opcode != _OPCODES[kind]:
         raise McapError(f"expected a {kind.__name__} record at byte {pos}, found opcode 0x{opcode:02x}")
-    body = f.read(length)
-    if len(body) < length:
+    if pos + _RECORD_HEAD.size + length > size:           # never asked of the file: it would be allocated
         raise McapError(f"the {kind.__name__} record at byte {pos} is cut short")
-    return parse_record(kind, body)
+    return parse_record(kind, f.read(length))
 
 
 def parse_record(kind: Any, body: bytes | memoryview) -> Any:
