@@ -5,7 +5,7 @@ CI, a pipe) gets no redraws. tqdm is imported on first use. Not RT.
 from __future__ import annotations
 
 import sys
-from typing import TextIO
+from typing import Self, TextIO
 
 
 def is_terminal(stream: TextIO) -> bool:
@@ -22,7 +22,7 @@ class ProgressBar:
 
     ``show`` None = only on a terminal; ``delay`` s: drawn only once the work has taken that long
     (a quick job leaves no line); ``unit_scale``: k, M, G prefixes (bytes). ``total`` 0 = not known
-    yet (:meth:`to` may give it).
+    yet (:meth:`to` may give it). A context manager: closed however the work ends.
     """
 
     def __init__(self, total: int, stream: TextIO | None = None, *, desc: str, unit: str,
@@ -59,3 +59,9 @@ class ProgressBar:
     def close(self) -> None:
         """End the bar (its last state stays on the terminal)."""
         self._bar.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -24,12 +24,9 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     from rtctrl.progress import ProgressBar
     from rtctrl.recording.recover import recover
 
-    bar = ProgressBar(0, desc="recovering", unit="B", unit_scale=True, delay=1.0)   # a terminal, a long file
-    try:
+    with ProgressBar(0, desc="recovering", unit="B", unit_scale=True, delay=1.0) as bar:   # a terminal, a long file
         report = recover(args.file, args.out, compression=cfg.recording.compression, replace=args.force,
                          progress=bar.to)
-    finally:
-        bar.close()
     print(report.line())
     for line in report.details():  # what was left out or rebuilt, one line each
         print(line)

@@ -95,11 +95,8 @@ def read_recording_with_progress(path: str) -> Recording:
     from rtctrl.progress import ProgressBar
     from rtctrl.recording import read_recording
 
-    bar = ProgressBar(0, desc="reading", unit="msg", delay=1.0)
-    try:
+    with ProgressBar(0, desc="reading", unit="msg", delay=1.0) as bar:
         return read_recording(path, progress=bar.to)
-    finally:
-        bar.close()
 
 
 def run(args: argparse.Namespace, cfg: Config) -> int:
@@ -115,4 +112,3 @@ def run(args: argparse.Namespace, cfg: Config) -> int:
     else:
         print(format_stats(s))
     return 0
-

@@ -71,8 +71,8 @@ class RunsProgress(ProgressBar):
     """A progress bar over ``total`` cycles of several runs (``compare``), the current run's name
     beside it; drawn only on a terminal (:mod:`rtctrl.progress`)."""
 
-    def __init__(self, total: int, stream: TextIO | None = None) -> None:
-        super().__init__(max(1, int(total)), stream, desc="compare", unit="cycle")
+    def __init__(self, total: int, stream: TextIO | None = None, show: bool | None = None) -> None:
+        super().__init__(max(1, int(total)), stream, desc="compare", unit="cycle", show=show)
         self.done = 0
 
     def start(self, label: str) -> None:
@@ -184,23 +184,16 @@ def run_controller(cfg: Config, design: RobotDesigns | None = None, *, duration:
 
 def _run_plan(plan: Sequence[tuple[str, Config]], design: RobotDesigns, duration: float | None,
               progress: bool, stream: TextIO | None) -> list[RunOutput]:
-    """Run each (label, cfg) of ``plan`` with one progress bar over all of them."""
-    bar = None
-    if progress:
-        total = sum(assembly.run_cycles(c, duration) for _, c in plan)
-        bar = RunsProgress(total, stream)
+    """Run each (label, cfg) of ``plan`` with one progress bar over all of them (with ``progress``; on a
+    terminal)."""
+    total = sum(assembly.run_cycles(c, duration) for _, c in plan)
     outs = []
-    for label, c in plan:
-        cb = None
-        if bar is not None:
+    with RunsProgress(total, stream, show=None if progress else False) as bar:
+        for label, c in plan:
             bar.start(label)
-            cb = bar.callback(bar.done)
-        out = run_controller(c, design, duration=duration, progress=cb)
-        if bar is not None:
+            out = run_controller(c, design, duration=duration, progress=bar.callback(bar.done) if progress else None)
             bar.finish_run(len(out.records))
-        outs.append(out)
-    if bar is not None:
-        bar.close()
+            outs.append(out)
     return outs
 
 

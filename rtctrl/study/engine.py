@@ -44,8 +44,7 @@ def execute_all(fn: Callable[[Any], Any], tasks: Mapping[str, Any], on_result: R
     labels = labels or {}
     if not tasks:
         return {"mode": "none", "workers": 0}
-    bar = ProgressBar(len(tasks), stream, desc="study", unit="run", show=progress)
-    try:
+    with ProgressBar(len(tasks), stream, desc="study", unit="run", show=progress) as bar:
         if workers == 0 and scheduler is None:
             for key, task in tasks.items():
                 try:
@@ -57,8 +56,6 @@ def execute_all(fn: Callable[[Any], Any], tasks: Mapping[str, Any], on_result: R
                 bar.update(1)
             return {"mode": "process", "workers": 1}
         return _on_dask(fn, tasks, on_result, labels, workers, scheduler, bar, stream)
-    finally:
-        bar.close()
 
 
 def _connect(client_type: Any, scheduler: str | None) -> Any:
